@@ -1,0 +1,494 @@
+"""Robot model: the paper's dynamics (1) and measurements (2), from Pinocchio.
+
+State ``x = (q, v)`` with ``nx = nq + nv``; input ``u = tau`` (joint torques,
+``nu = nv``). The discrete dynamics ``x_{k+1} = f(x_k, u_k)`` integrate the
+continuous forward dynamics ``a = ABA(q, v, tau)`` over one sampling period
+``ts_s`` with either
+
+- ``"euler"`` (default): semi-implicit Euler, the scheme of Crocoddyl's
+  ``IntegratedActionModelEuler``::
+
+      v+ = v + a ts,   q+ = q + v+ ts
+
+- ``"rk4"``: the classical fourth-order Runge-Kutta scheme on ``(q, v)``.
+
+The Jacobians ``df/dx`` and ``df/du`` are built from Pinocchio's analytic ABA
+derivatives (``computeABADerivatives``), chained through the integrator; they
+are never finite differences.
+
+Scope: configuration spaces that are vector spaces (``nq == nv``: revolute and
+prismatic joints, fixed base). A free-flyer, planar or continuous
+(unbounded revolute) joint raises :class:`UnsupportedRobotError` at load time,
+naming the joint.
+
+Torque limits: from the URDF ``effort`` attribute, overridable. An effort of 0
+or a missing attribute means "no limit" (URDF uses 0 for "unspecified"), and
+becomes ``inf`` here. The model is frictionless and undamped: the paper states
+no friction, and Pinocchio's ABA ignores the URDF damping fields.
+
+Pinocchio ``Data`` is kept per thread, so one :class:`RobotModel` may be used
+by the robot node and the operator node running in different threads.
+"""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pinocchio as pin
+
+from evtele.errors import DimensionError, RobotLoadError, UnsupportedRobotError
+
+__all__ = [
+    "RobotModel",
+    "load_robot",
+    "available_robots",
+    "Measurement",
+    "JointPositionMeasurement",
+    "EndEffectorPositionMeasurement",
+    "SHIPPED_ROBOTS_DIR",
+]
+
+Integrator = Literal["euler", "rk4"]
+
+#: Folder of the robot descriptions and task files that ship with evtele.
+SHIPPED_ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+
+# example-robot-data robots that need a reduction to fit the scope, with the
+# joints to lock at their neutral position.
+_LOCKED_JOINTS: dict[str, tuple[str, ...]] = {
+    "panda": ("panda_finger_joint1", "panda_finger_joint2"),
+}
+# End-effector frame per example-robot-data robot (default: the last frame).
+_EE_FRAMES: dict[str, str] = {
+    "ur5": "tool0",
+    "ur3": "tool0",
+    "ur10": "tool0",
+    "panda": "panda_hand",
+    "double_pendulum": "link2",
+    "double_pendulum_simple": "link2",
+}
+
+
+@dataclass(eq=False)
+class RobotModel:
+    """A fixed-base robot with vector-space configuration, discretised in time.
+
+    Build it with :func:`load_robot`. Arrays are ``float64``; ``x`` has shape
+    ``[nx]`` and ``u`` shape ``[nu]``.
+    """
+
+    name: str
+    model: pin.Model
+    visual_model: pin.GeometryModel | None = None
+    collision_model: pin.GeometryModel | None = None
+    ts_s: float = 0.01
+    integrator: Integrator = "euler"
+    ee_frame: str = ""
+    u_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    source: str = ""
+    _local: threading.local = field(default_factory=threading.local, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.integrator not in ("euler", "rk4"):
+            raise RobotLoadError(
+                f"integrator {self.integrator!r} is unknown; use 'euler' or 'rk4'"
+            )
+        if not (self.ts_s > 0 and np.isfinite(self.ts_s)):
+            raise RobotLoadError(f"ts_s={self.ts_s!r} must be a positive number of seconds")
+        if not self.ee_frame:
+            self.ee_frame = self.model.frames[self.model.nframes - 1].name
+        if not self.model.existFrame(self.ee_frame):
+            names = [f.name for f in self.model.frames]
+            raise RobotLoadError(
+                f"end-effector frame {self.ee_frame!r} is not in robot {self.name!r}; "
+                f"choose one of {names}"
+            )
+        self.ee_frame_id = self.model.getFrameId(self.ee_frame)
+        u_max = np.asarray(self.u_max, dtype=float)
+        if u_max.size == 0:
+            u_max = _effort_to_limits(self.model.effortLimit)
+        elif u_max.shape != (self.nu,):
+            raise DimensionError(
+                f"u_max has shape {u_max.shape} but robot {self.name!r} has nu={self.nu}; "
+                f"give one limit per joint (inf for none)"
+            )
+        if np.any(u_max <= 0):
+            raise RobotLoadError(f"u_max={u_max.tolist()} must be positive (use inf for no limit)")
+        u_max.setflags(write=False)
+        self.u_max = u_max
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def nq(self) -> int:
+        return int(self.model.nq)
+
+    @property
+    def nv(self) -> int:
+        return int(self.model.nv)
+
+    @property
+    def nx(self) -> int:
+        return self.nq + self.nv
+
+    @property
+    def nu(self) -> int:
+        return self.nv
+
+    @property
+    def u_min(self) -> np.ndarray:
+        return -self.u_max
+
+    @property
+    def has_torque_limits(self) -> bool:
+        return bool(np.any(np.isfinite(self.u_max)))
+
+    @property
+    def data(self) -> pin.Data:
+        """Pinocchio data for the calling thread."""
+        d = getattr(self._local, "data", None)
+        if d is None:
+            d = self.model.createData()
+            self._local.data = d
+        return d
+
+    def with_options(
+        self,
+        *,
+        ts_s: float | None = None,
+        integrator: Integrator | None = None,
+        u_max: np.ndarray | None = None,
+    ) -> RobotModel:
+        """A copy with other sampling time, integrator or torque limits."""
+        return RobotModel(
+            name=self.name,
+            model=self.model,
+            visual_model=self.visual_model,
+            collision_model=self.collision_model,
+            ts_s=self.ts_s if ts_s is None else float(ts_s),
+            integrator=self.integrator if integrator is None else integrator,
+            ee_frame=self.ee_frame,
+            u_max=self.u_max if u_max is None else np.asarray(u_max, dtype=float),
+            source=self.source,
+        )
+
+    def neutral_state(self) -> np.ndarray:
+        """``[nx]``: neutral configuration, zero velocity."""
+        return np.concatenate([pin.neutral(self.model), np.zeros(self.nv)])
+
+    def check_state(self, x: np.ndarray, name: str = "x") -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.nx,):
+            raise DimensionError(
+                f"{name} has shape {x.shape}, robot {self.name!r} needs ({self.nx},) = (q, v)"
+            )
+        return x
+
+    # -------------------------------------------------------------- dynamics
+    def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Forward dynamics ``a = M(q)^-1 (tau - b(q, v))`` by ABA, ``[nv]``."""
+        return pin.aba(self.model, self.data, q, v, tau).copy()
+
+    def _xdot_derivs(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous ``xdot = (v, a)`` and its Jacobians ``[nx, nx]``, ``[nx, nu]``."""
+        nq = self.nq
+        q, v = x[:nq], x[nq:]
+        da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u)
+        a = self.data.ddq.copy()
+        nx, nv = self.nx, self.nv
+        A = np.zeros((nx, nx))
+        A[:nq, nq:] = np.eye(nv)
+        A[nq:, :nq] = da_dq
+        A[nq:, nq:] = da_dv
+        B = np.zeros((nx, nv))
+        B[nq:, :] = da_du
+        return np.concatenate([v, a]), A, B
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Discrete dynamics ``f(x, u)`` of eq. (1) without noise, ``[nx]``."""
+        nq, dt = self.nq, self.ts_s
+        if self.integrator == "euler":
+            q, v = x[:nq], x[nq:]
+            a = pin.aba(self.model, self.data, q, v, u)
+            v_next = v + a * dt
+            return np.concatenate([q + v_next * dt, v_next])
+        k1 = self._xdot(x, u)
+        k2 = self._xdot(x + 0.5 * dt * k1, u)
+        k3 = self._xdot(x + 0.5 * dt * k2, u)
+        k4 = self._xdot(x + dt * k3, u)
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def _xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        nq = self.nq
+        a = pin.aba(self.model, self.data, x[:nq], x[nq:], u)
+        return np.concatenate([x[nq:], a])
+
+    def step_derivatives(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``f(x, u)`` and its analytic Jacobians ``Fx [nx, nx]``, ``Fu [nx, nu]``."""
+        nq, nv, dt = self.nq, self.nv, self.ts_s
+        if self.integrator == "euler":
+            q, v = x[:nq], x[nq:]
+            da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u)
+            a = self.data.ddq
+            v_next = v + a * dt
+            x_next = np.concatenate([q + v_next * dt, v_next])
+            Fx = np.empty((self.nx, self.nx))
+            Fx[nq:, :nq] = dt * da_dq
+            Fx[nq:, nq:] = dt * da_dv
+            Fx[nq:, nq:] += np.eye(nv)
+            Fx[:nq, :] = dt * Fx[nq:, :]
+            Fx[:nq, :nq] += np.eye(nq)
+            Fu = np.empty((self.nx, nv))
+            Fu[nq:] = dt * da_du
+            Fu[:nq] = dt * Fu[nq:]
+            return x_next, Fx, Fu
+        I = np.eye(self.nx)
+        k1, A1, B1 = self._xdot_derivs(x, u)
+        x2 = x + 0.5 * dt * k1
+        k2, A2, B2 = self._xdot_derivs(x2, u)
+        x3 = x + 0.5 * dt * k2
+        k3, A3, B3 = self._xdot_derivs(x3, u)
+        x4 = x + dt * k3
+        k4, A4, B4 = self._xdot_derivs(x4, u)
+        dk1x, dk1u = A1, B1
+        dk2x = A2 @ (I + 0.5 * dt * dk1x)
+        dk2u = A2 @ (0.5 * dt * dk1u) + B2
+        dk3x = A3 @ (I + 0.5 * dt * dk2x)
+        dk3u = A3 @ (0.5 * dt * dk2u) + B3
+        dk4x = A4 @ (I + dt * dk3x)
+        dk4u = A4 @ (dt * dk3u) + B4
+        x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        Fx = I + (dt / 6.0) * (dk1x + 2.0 * dk2x + 2.0 * dk3x + dk4x)
+        Fu = (dt / 6.0) * (dk1u + 2.0 * dk2u + 2.0 * dk3u + dk4u)
+        return x_next, Fx, Fu
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Joint-space inertia ``M(q)`` (CRBA, symmetrised), ``[nv, nv]``."""
+        M = pin.crba(self.model, self.data, q)
+        return np.triu(M) + np.triu(M, 1).T
+
+    def gravity_torque(self, q: np.ndarray) -> np.ndarray:
+        """Generalised gravity ``g(q)``, ``[nv]``."""
+        return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
+    # ------------------------------------------------------------ kinematics
+    def ee_position(self, q: np.ndarray) -> np.ndarray:
+        """World position of the end-effector frame, ``[3]``."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self.ee_frame_id].translation.copy()
+
+    def ee_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``d p_ee / d q`` in the world frame, ``[3, nv]``."""
+        J = pin.computeFrameJacobian(
+            self.model, self.data, q, self.ee_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
+        return J[:3, :].copy()
+
+    def clip_torque(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, -self.u_max, self.u_max)
+
+
+def _effort_to_limits(effort: np.ndarray) -> np.ndarray:
+    e = np.asarray(effort, dtype=float).copy()
+    e[~(e > 0)] = np.inf  # 0 or NaN: "unspecified" in URDF, i.e. no limit
+    return e
+
+
+def _check_scope(model: pin.Model, name: str) -> None:
+    for jid in range(1, model.njoints):
+        j = model.joints[jid]
+        if j.nq != j.nv:
+            raise UnsupportedRobotError(
+                f"robot {name!r}: joint {model.names[jid]!r} ({j.shortname()}) has nq={j.nq} "
+                f"!= nv={j.nv}; evtele supports fixed-base robots with revolute or prismatic "
+                f"joints only (no free-flyer, planar or continuous joints)"
+            )
+
+
+# ------------------------------------------------------------------- loading
+def available_robots() -> dict[str, str]:
+    """Names that :func:`load_robot` accepts, mapped to where they come from."""
+    out: dict[str, str] = {}
+    if SHIPPED_ROBOTS_DIR.is_dir():
+        for d in sorted(SHIPPED_ROBOTS_DIR.iterdir()):
+            if (d / f"{d.name}.urdf").is_file():
+                out[d.name] = "shipped URDF"
+    try:
+        import example_robot_data as erd
+
+        for n in erd.ROBOTS:
+            out.setdefault(n, "example-robot-data")
+    except ImportError:  # pragma: no cover - dependency is required
+        pass
+    return out
+
+
+def load_robot(
+    name_or_path: str | Path,
+    *,
+    ts_s: float = 0.01,
+    integrator: Integrator = "euler",
+    u_max: np.ndarray | list[float] | None = None,
+    ee_frame: str | None = None,
+    locked_joints: tuple[str, ...] | None = None,
+) -> RobotModel:
+    """Load a robot from a URDF path, a shipped robot, or an example-robot-data name.
+
+    ``name_or_path`` is tried in this order: an existing ``.urdf`` file; a robot
+    shipped under ``robots/<name>/<name>.urdf``; an example-robot-data name.
+    Panda's two finger joints are locked, giving the 7-joint arm.
+    """
+    spec = str(name_or_path)
+    p = Path(spec)
+    kwargs = dict(ts_s=ts_s, integrator=integrator)
+    if spec.endswith(".urdf") or p.suffix == ".urdf" or p.is_file():
+        model, vis, col = _load_urdf(p)
+        name = p.stem
+        source = str(p)
+    elif (SHIPPED_ROBOTS_DIR / spec / f"{spec}.urdf").is_file():
+        model, vis, col = _load_urdf(SHIPPED_ROBOTS_DIR / spec / f"{spec}.urdf")
+        name, source = spec, f"shipped:{spec}"
+    else:
+        model, vis, col = _load_erd(spec)
+        name, source = spec, f"example-robot-data:{spec}"
+    locks = _LOCKED_JOINTS.get(name, ()) if locked_joints is None else locked_joints
+    if locks:
+        model, vis, col = _lock_joints(model, vis, col, locks, name)
+    _check_scope(model, name)
+    frame = ee_frame or _EE_FRAMES.get(name, "")
+    if not frame and model.existFrame("ee"):
+        frame = "ee"
+    return RobotModel(
+        name=name,
+        model=model,
+        visual_model=vis,
+        collision_model=col,
+        ee_frame=frame,
+        u_max=np.zeros(0) if u_max is None else np.asarray(u_max, dtype=float),
+        source=source,
+        **kwargs,
+    )
+
+
+def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryModel]:
+    if not path.is_file():
+        raise RobotLoadError(f"URDF file {str(path)!r} does not exist; check the path")
+    text = path.read_text(errors="replace")
+    if "<robot" not in text:
+        raise RobotLoadError(
+            f"URDF file {str(path)!r} has no <robot> element; is it a URDF?"
+        )
+    try:
+        model = pin.buildModelFromUrdf(str(path))
+    except Exception as err:  # pinocchio raises ValueError/RuntimeError with C++ text
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise RobotLoadError(
+            f"URDF file {str(path)!r} could not be parsed ({first}); fix the XML or the "
+            f"joint/link definitions"
+        ) from err
+    pkg_dirs = [str(path.parent), str(path.parent.parent)]
+    try:
+        vis = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs)
+        col = pin.buildGeomFromUrdf(
+            model, str(path), pin.GeometryType.COLLISION, package_dirs=pkg_dirs
+        )
+    except Exception:  # meshes not found: dynamics still work, only rendering needs them
+        vis = col = None
+    return model, vis, col
+
+
+def _load_erd(name: str) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryModel]:
+    import example_robot_data as erd
+
+    if name not in erd.ROBOTS:
+        shipped = [d.name for d in SHIPPED_ROBOTS_DIR.iterdir()] if SHIPPED_ROBOTS_DIR.is_dir() else []
+        raise RobotLoadError(
+            f"robot {name!r} is neither a URDF file, a shipped robot ({', '.join(shipped)}) nor "
+            f"an example-robot-data name; run 'evtele robots' to list the names"
+        )
+    try:
+        wrapper = erd.load(name)
+    except Exception as err:
+        raise RobotLoadError(
+            f"example-robot-data could not load {name!r} ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''}); check its installation"
+        ) from err
+    return wrapper.model, wrapper.visual_model, wrapper.collision_model
+
+
+def _lock_joints(model, vis, col, locks, name):
+    ids = []
+    for j in locks:
+        if not model.existJointName(j):
+            raise RobotLoadError(f"robot {name!r} has no joint {j!r} to lock")
+        ids.append(model.getJointId(j))
+    q0 = pin.neutral(model)
+    geoms = [g for g in (vis, col) if g is not None]
+    if geoms:
+        red, geoms_red = pin.buildReducedModel(model, geoms, ids, q0)
+        it = iter(geoms_red)
+        vis_r = next(it) if vis is not None else None
+        col_r = next(it) if col is not None else None
+        return red, vis_r, col_r
+    return pin.buildReducedModel(model, ids, q0), None, None
+
+
+# --------------------------------------------------------------- measurements
+class Measurement(ABC):
+    """Measurement model ``y = h(x) + w`` of eq. (2), with Jacobian ``H = dh/dx``."""
+
+    ny: int
+
+    @abstractmethod
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """``[ny]`` noise-free measurement of state ``x [nx]``."""
+
+    @abstractmethod
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``[ny, nx]`` Jacobian ``dh/dx`` at ``x``."""
+
+
+@dataclass(eq=False)
+class JointPositionMeasurement(Measurement):
+    """The paper's sensor: the joint positions, ``y = q + w``. Linear."""
+
+    robot: RobotModel
+
+    def __post_init__(self) -> None:
+        self.ny = self.robot.nq
+        H = np.zeros((self.robot.nq, self.robot.nx))
+        H[:, : self.robot.nq] = np.eye(self.robot.nq)
+        H.setflags(write=False)
+        self._H = H
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.array(x[: self.robot.nq], dtype=float)
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        return self._H
+
+
+@dataclass(eq=False)
+class EndEffectorPositionMeasurement(Measurement):
+    """World position of the end-effector from forward kinematics. Nonlinear."""
+
+    robot: RobotModel
+
+    def __post_init__(self) -> None:
+        self.ny = 3
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return self.robot.ee_position(x[: self.robot.nq])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        H = np.zeros((3, self.robot.nx))
+        H[:, : self.robot.nq] = self.robot.ee_jacobian(x[: self.robot.nq])
+        return H
