@@ -1,0 +1,59 @@
+"""The Gaussian belief N(mean, cov) at a time step, as exchanged by the nodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evtele.errors import DimensionError
+
+__all__ = ["Gaussian"]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Gaussian:
+    """An immutable Gaussian belief ``N(mean, cov)`` about the state at step ``k``.
+
+    ``mean`` has shape ``[n]`` and ``cov`` ``[n, n]``; both are read-only copies.
+    ``cov`` is stored exactly symmetric.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    k: int = 0
+
+    def __post_init__(self) -> None:
+        mean = np.asarray(self.mean, dtype=float)
+        cov = np.asarray(self.cov, dtype=float)
+        if mean.ndim != 1:
+            raise DimensionError(f"Gaussian mean must be a vector, got shape {mean.shape}")
+        n = mean.shape[0]
+        if cov.shape != (n, n):
+            raise DimensionError(
+                f"Gaussian cov has shape {cov.shape}; it must be ({n}, {n}) to match the mean"
+            )
+        object.__setattr__(self, "mean", _readonly(mean))
+        object.__setattr__(self, "cov", _readonly(0.5 * (cov + cov.T)))
+        object.__setattr__(self, "k", int(self.k))
+
+    @property
+    def n(self) -> int:
+        return int(self.mean.shape[0])
+
+    def with_step(self, k: int) -> Gaussian:
+        return Gaussian(self.mean, self.cov, k)
+
+    def same_as(self, other: Gaussian) -> bool:
+        """Bit-for-bit equality of mean, covariance and step."""
+        return (
+            self.k == other.k
+            and np.array_equal(self.mean, other.mean)
+            and np.array_equal(self.cov, other.cov)
+        )
