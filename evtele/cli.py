@@ -1,0 +1,269 @@
+"""The ``evtele`` command line.
+
+    evtele run [--task FILE | --robot NAME] [--delta-est F] [--delta-ctrl F] [--seed N]
+               [--control-law predicted|estimated] [--out DIR]
+               [--transport memory|can] [--can-fd] [--bitrate B] [--data-bitrate B]
+               [--can-interface virtual|socketcan] [--can-channel CH] [--viz]
+    evtele robots
+    evtele demo [--out DIR]
+    evtele replay DIR --html FILE
+    evtele plot DIR [--png FILE]
+    evtele sweep --task FILE --param delta_est --values 0,1,2 --runs 50 [--jobs N] --out DIR
+    evtele reproduce [--runs 50] [--out DIR]
+
+Every user error is one line on stderr (exit code 2), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from evtele.errors import EvteleError
+
+__all__ = ["main", "build_parser"]
+
+PAPER_TASK = "two_link_arm/reach.toml"
+
+
+def _task_from_args(args):
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.task import default_task, load_task
+
+    if args.task and args.robot:
+        raise EvteleError("give either --task FILE or --robot NAME, not both")
+    if args.task:
+        p = Path(args.task)
+        if not p.is_file() and (SHIPPED_ROBOTS_DIR / args.task).is_file():
+            p = SHIPPED_ROBOTS_DIR / args.task
+        task = load_task(p)
+    elif args.robot:
+        shipped = SHIPPED_ROBOTS_DIR / args.robot / "reach.toml"
+        task = load_task(shipped) if shipped.is_file() and not args.default_task else default_task(args.robot)
+    else:
+        task = load_task(SHIPPED_ROBOTS_DIR / PAPER_TASK)
+    return task.with_overrides(
+        delta_est=args.delta_est,
+        delta_ctrl=args.delta_ctrl,
+        control_law=args.control_law,
+        duration_s=args.duration,
+    )
+
+
+def _transport_from_args(args) -> tuple[str, dict]:
+    opts: dict = {}
+    if args.transport == "can":
+        opts = {
+            "fd": bool(args.can_fd),
+            "interface": args.can_interface,
+            "channel": args.can_channel,
+        }
+        if args.bitrate is not None:
+            opts["bitrate"] = args.bitrate
+        if args.data_bitrate is not None:
+            opts["data_bitrate"] = args.data_bitrate
+    return args.transport, opts
+
+
+def _print_summary(s: dict, out: Path | None) -> None:
+    rows = [
+        ("task", s.get("task")),
+        ("seed", s.get("seed")),
+        ("transport", s.get("transport")),
+        ("delta_est / delta_ctrl", f"{s['delta_est']:g} / {s['delta_ctrl']:g}"),
+        ("estimates sent (R_est)", f"{s['n_est']} of {s['n_steps']} ({s['R_est']:.3f})"),
+        ("policies sent (R_ctrl)", f"{s['n_ctrl']} of {s['n_decisions']} ({s['R_ctrl']:.3f})"),
+        ("P_est / max d_est", f"{s['P_est']:.4g} / {s['max_d_est']:.4g}"),
+        ("P_ctrl / max d_ctrl", f"{s['P_ctrl']:.4g} / {s['max_d_ctrl']:.4g}"),
+        ("Fact 1 / Fact 2", f"{'held' if s['fact1_ok'] else 'VIOLATED'} / {'held' if s['fact2_ok'] else 'VIOLATED'}"),
+        ("bytes est / ctrl", f"{s['bytes_est']} / {s['bytes_ctrl']}"),
+        ("final error |x_K - x_goal|", f"{s['final_error']:.4g} (start-goal {s['start_goal_distance']:.4g})"),
+        ("realised cost", f"{s['realized_cost']:.6g}"),
+        ("wall time", f"{s['wall_time_s']:.2f} s"),
+    ]
+    if "bus_load" in s:
+        rows.append(("bus load", f"{s['bus_load']:.4g}"))
+    rows.append(("rejected messages", s.get("rejected", 0)))
+    w = max(len(r[0]) for r in rows)
+    for k, v in rows:
+        print(f"  {k:<{w}}  {v}")
+    if out is not None:
+        print(f"  results in {out}/ (episode.npz, summary.json)")
+
+
+def cmd_run(args) -> int:
+    from evtele.sim.episode import run_episode
+
+    task = _task_from_args(args)
+    name, opts = _transport_from_args(args)
+    out = Path(args.out) if args.out else None
+    on_step = None
+    viewer = None
+    if args.viz:
+        from evtele.viz import LiveViewer
+
+        robot = task.load_robot()
+        import numpy as np
+
+        viewer = LiveViewer(robot, np.asarray(task.x_goal))
+        print(f"meshcat viewer at {viewer.url}", file=sys.stderr)
+
+        def on_step(k, x_true, p_hat, p_check, est_sent, ctrl_sent):
+            viewer.update(k, x_true, p_hat.mean, p_check.mean, est_sent, ctrl_sent)
+
+    try:
+        res = run_episode(task, args.seed, transport=name, transport_options=opts, out_dir=out, on_step=on_step)
+    finally:
+        if viewer is not None:
+            viewer.close()
+    _print_summary(res.summary, out)
+    return 0 if (res.summary["fact1_ok"] and res.summary["fact2_ok"]) else 1
+
+
+def cmd_demo(args) -> int:
+    """The paper's scenario end to end: one episode, its plot and replay, and where they are."""
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import load_task
+
+    out = Path(args.out)
+    task = load_task(SHIPPED_ROBOTS_DIR / PAPER_TASK)
+    print(f"evtele demo: {task.description}")
+    res = run_episode(task, args.seed, out_dir=out)
+    _print_summary(res.summary, out)
+    try:
+        from evtele.viz import plot_episode, write_replay_html
+
+        png = plot_episode(out, out / "episode.png")
+        html = write_replay_html(out, out / "replay.html")
+        print(f"  plot (paper Fig. 5 layout): {png}")
+        print(f"  3D replay (open in a browser): {html}")
+    except ImportError:
+        pass
+    return 0 if (res.summary["fact1_ok"] and res.summary["fact2_ok"]) else 1
+
+
+def cmd_robots(args) -> int:
+    from evtele.robot import available_robots
+    from evtele.sim.task import find_tasks
+
+    tasks = find_tasks()
+    print("Task files (evtele run --task robots/<robot>/<task>.toml):")
+    for robot, files in tasks.items():
+        for f in files:
+            print(f"  {robot}/{f.name}")
+    print("Robots (evtele run --robot NAME; in scope: fixed base, revolute/prismatic joints):")
+    for name, src in available_robots().items():
+        print(f"  {name:<28} {src}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from evtele.viz import write_replay_html
+
+    path = write_replay_html(Path(args.dir), Path(args.html))
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from evtele.viz import plot_episode
+
+    d = Path(args.dir)
+    path = plot_episode(d, Path(args.png) if args.png else d / "episode.png")
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from evtele.experiments.sweep import sweep_main
+
+    return sweep_main(args)
+
+
+def cmd_reproduce(args) -> int:
+    from evtele.experiments.reproduce import reproduce_main
+
+    return reproduce_main(args)
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", help="task file (TOML), e.g. robots/two_link_arm/reach.toml")
+    p.add_argument("--robot", help="robot name or URDF path; uses its reach.toml or a default task")
+    p.add_argument("--default-task", action="store_true", help="with --robot: ignore shipped task files")
+    p.add_argument("--delta-est", type=float, help="estimation threshold (12); 0 = periodic")
+    p.add_argument("--delta-ctrl", type=float, help="control threshold (16); 0 = periodic")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episode's random generator")
+    p.add_argument("--control-law", choices=["predicted", "estimated"], help="(19) or (20)")
+    p.add_argument("--duration", type=float, help="override the task duration, s")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="evtele", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("run", help="run one episode and print a summary")
+    _add_run_options(p)
+    p.add_argument("--out", help="output folder for episode.npz and summary.json")
+    p.add_argument("--transport", default="memory", choices=["memory", "can"])
+    p.add_argument("--can-fd", action="store_true", help="CAN FD (64-byte frames)")
+    p.add_argument("--bitrate", type=int, help="CAN (nominal) bitrate, bit/s")
+    p.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate, bit/s")
+    p.add_argument("--can-interface", default="virtual", choices=["virtual", "socketcan"])
+    p.add_argument("--can-channel", help="e.g. vcan0 or can0 (socketcan)")
+    p.add_argument("--viz", action="store_true", help="show the episode live in meshcat")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="the paper's scenario end to end")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("robots", help="list robots and task files")
+    p.set_defaults(func=cmd_robots)
+
+    p = sub.add_parser("replay", help="write a self-contained HTML replay of an episode")
+    p.add_argument("dir")
+    p.add_argument("--html", required=True)
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("plot", help="plot an episode in the layout of the paper's Fig. 5")
+    p.add_argument("dir")
+    p.add_argument("--png")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("sweep", help="Monte-Carlo sweep over a threshold")
+    p.add_argument("--task", required=True)
+    p.add_argument("--param", required=True, choices=["delta_est", "delta_ctrl"])
+    p.add_argument("--values", required=True, help="comma-separated values")
+    p.add_argument("--runs", type=int, default=50)
+    p.add_argument("--jobs", type=int, default=0, help="parallel processes (0 = all cores)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--duration", type=float, help="override the task duration, s")
+    p.add_argument("--seed0", type=int, default=0, help="first seed")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report")
+    p.add_argument("--runs", type=int, default=50)
+    p.add_argument("--out", default="out/reproduce")
+    p.add_argument("--jobs", type=int, default=0)
+    p.add_argument("--duration", type=float, help="shorter episodes for a quick check, s")
+    p.set_defaults(func=cmd_reproduce)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except EvteleError as err:
+        print(f"evtele: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("evtele: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

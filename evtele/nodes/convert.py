@@ -1,0 +1,110 @@
+"""Between the maths and the wire: beliefs and policies to messages and back.
+
+The receiving side checks every decoded message for sense before it lets it
+near its estimator or controller; a message that fails is counted as rejected
+under a reason and dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evtele.control.policies import AffinePolicy
+from evtele.estimation.belief import Gaussian
+from evtele.nodes.base import NodeCounters
+from evtele.wire import EstimateMsg, PolicyMsg
+
+__all__ = [
+    "estimate_msg",
+    "belief_from_msg",
+    "belief_from_msg_checked",
+    "policy_msg",
+    "affine_arrays",
+    "policy_from_wire",
+    "policy_from_msg",
+]
+
+
+def estimate_msg(b: Gaussian) -> EstimateMsg:
+    return EstimateMsg(step=b.k, mean=np.asarray(b.mean), cov=np.asarray(b.cov))
+
+
+def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
+    return Gaussian(np.asarray(msg.mean, dtype=float), np.asarray(msg.cov, dtype=float), int(msg.step))
+
+
+def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaussian | None:
+    """The belief in ``msg`` if it is an estimate the operator can use at step ``k``."""
+    if not isinstance(msg, EstimateMsg):
+        counters.reject("unexpected_type")
+        return None
+    mean = np.asarray(msg.mean, dtype=float)
+    cov = np.asarray(msg.cov, dtype=float)
+    if mean.shape != (n,) or cov.shape != (n, n):
+        counters.reject("wrong_dimension")
+        return None
+    if int(msg.step) != k:
+        counters.reject("wrong_step")
+        return None
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        counters.reject("non_finite")
+        return None
+    try:
+        np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        counters.reject("covariance_not_pd")
+        return None
+    return Gaussian(mean, cov, k)
+
+
+def policy_msg(policy) -> PolicyMsg:
+    """Any policy with per-step ``F [M, nu, nx]`` and ``r [M, nu]`` (eq. 10)."""
+    F, r = affine_arrays(policy)
+    return PolicyMsg(k0=int(policy.k0), F=F, r=r)
+
+
+def affine_arrays(policy) -> tuple[np.ndarray, np.ndarray]:
+    """``(F [M, nu, nx], r [M, nu])`` of a policy in the form of eq. (10).
+
+    A constant-gain policy (8) becomes one step, which the receiver holds
+    beyond its horizon.
+    """
+    F = np.asarray(policy.F, dtype=float)
+    if F.ndim == 2:
+        F = F[None]
+    r = getattr(policy, "r", None)
+    r = np.zeros(F.shape[:2]) if r is None else np.asarray(r, dtype=float)
+    if r.ndim == 1:
+        r = r[None]
+    return F, r
+
+
+def policy_from_wire(msg: PolicyMsg, u_min: np.ndarray, u_max: np.ndarray) -> AffinePolicy:
+    return AffinePolicy(
+        k0=int(msg.k0),
+        F=np.asarray(msg.F, dtype=float),
+        r=np.asarray(msg.r, dtype=float),
+        u_min=u_min,
+        u_max=u_max,
+    )
+
+
+def policy_from_msg(
+    msg, nx: int, nu: int, u_min: np.ndarray, u_max: np.ndarray, k: int, counters: NodeCounters
+) -> AffinePolicy | None:
+    """The policy in ``msg`` if the robot can run it from step ``k``."""
+    if not isinstance(msg, PolicyMsg):
+        counters.reject("unexpected_type")
+        return None
+    F = np.asarray(msg.F, dtype=float)
+    r = np.asarray(msg.r, dtype=float)
+    if F.ndim != 3 or F.shape[1:] != (nu, nx) or r.shape != (F.shape[0], nu) or F.shape[0] < 1:
+        counters.reject("wrong_dimension")
+        return None
+    if int(msg.k0) > k:
+        counters.reject("wrong_step")
+        return None
+    if not (np.all(np.isfinite(F)) and np.all(np.isfinite(r))):
+        counters.reject("non_finite")
+        return None
+    return policy_from_wire(msg, u_min, u_max)

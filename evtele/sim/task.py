@@ -1,0 +1,385 @@
+"""Task files: everything about one scenario in one TOML file.
+
+``robots/<robot>/<task>.toml`` holds the model, the sampling time, the
+duration, start and goal, the noise and its schedule, the costs, the
+thresholds, the replanning period and the solver settings. Every key is
+checked: an unknown or misspelt key, a missing key, a negative threshold or a
+vector of the wrong dimension is a :class:`~evtele.errors.ConfigError` whose
+one-line message names the file and the key.
+
+Without a task file, :func:`default_task` builds a reach task for any robot in
+scope (see its docstring), so that ``evtele run --robot NAME`` works with one
+flag.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evtele.errors import ConfigError, EvteleError
+from evtele.robot import SHIPPED_ROBOTS_DIR, RobotModel, load_robot
+
+__all__ = ["Task", "NoiseWindow", "load_task", "default_task", "find_tasks", "SCHEMA"]
+
+
+@dataclass(frozen=True)
+class NoiseWindow:
+    """Process-noise STD multiplied by ``scale`` for ``start_s <= t < end_s``."""
+
+    start_s: float
+    end_s: float
+    scale: float
+    robot_knows: bool = True
+
+
+@dataclass(frozen=True)
+class Task:
+    """A complete scenario. Vectors are tuples so a Task is hashable and frozen."""
+
+    name: str
+    robot: str  # a name or path that load_robot accepts
+    ts_s: float
+    integrator: str
+    duration_s: float
+    x0: tuple[float, ...]
+    x_goal: tuple[float, ...]
+    process_std: tuple[float, ...]
+    measurement: str
+    measurement_std: tuple[float, ...]
+    initial_std: tuple[float, ...]
+    noise_windows: tuple[NoiseWindow, ...]
+    control_weight: tuple[float, ...]
+    terminal_weights: tuple[float, ...]
+    delta_est: float
+    delta_ctrl: float
+    divergence: str
+    replan_period_s: float
+    control_law: str
+    solver: dict = field(default_factory=dict, hash=False)
+    u_max: tuple[float, ...] | None = None
+    float_format: str = "float32"
+    source: str = ""
+    description: str = ""
+
+    @property
+    def n_steps(self) -> int:
+        """K, the number of steps of the episode."""
+        return int(round(self.duration_s / self.ts_s))
+
+    @property
+    def replan_every(self) -> int:
+        """Decision period in steps (the paper: 100 steps = 1 s)."""
+        return max(1, int(round(self.replan_period_s / self.ts_s)))
+
+    def load_robot(self) -> RobotModel:
+        return load_robot(
+            self.robot,
+            ts_s=self.ts_s,
+            integrator=self.integrator,  # type: ignore[arg-type]
+            u_max=None if self.u_max is None else np.asarray(self.u_max),
+        )
+
+    def with_overrides(self, **kw: Any) -> Task:
+        """A copy with some fields replaced (``None`` values are ignored), re-validated."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        t = replace(self, **kw)
+        _validate_numbers(t, t.source or t.name)
+        return t
+
+
+# key -> (required, kind). kind: "float", "int", "str", "bool", "vec", "table", "list"
+SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
+    "task": {"name": (True, "str"), "description": (False, "str")},
+    "robot": {
+        "model": (True, "str"),
+        "ts_s": (True, "float"),
+        "integrator": (False, "str"),
+        "u_max": (False, "vec"),
+    },
+    "scenario": {
+        "duration_s": (True, "float"),
+        "x0": (True, "vec"),
+        "x_goal": (True, "vec"),
+    },
+    "noise": {
+        "process_std": (True, "vec"),
+        "measurement": (False, "str"),
+        "measurement_std": (True, "vec"),
+        "initial_std": (True, "vec"),
+        "windows": (False, "list"),
+    },
+    "cost": {"control_weight": (True, "vec"), "terminal_weights": (True, "vec")},
+    "triggers": {
+        "delta_est": (True, "float"),
+        "delta_ctrl": (True, "float"),
+        "divergence": (False, "str"),
+    },
+    "control": {"replan_period_s": (True, "float"), "law": (False, "str")},
+    "solver": {
+        "max_iters": (False, "int"),
+        "tol_rel_cost": (False, "float"),
+        "tol_grad": (False, "float"),
+        "reg_init": (False, "float"),
+    },
+    "wire": {"float_format": (False, "str")},
+}
+_WINDOW_KEYS = {"start_s": "float", "end_s": "float", "scale": "float", "robot_knows": "bool"}
+
+
+def _err(src: str, key: str, what: str) -> ConfigError:
+    return ConfigError(f"task {src}: {key}: {what}")
+
+
+def _suggest(key: str, options) -> str:
+    m = difflib.get_close_matches(key, list(options), n=1)
+    return f"; did you mean {m[0]!r}?" if m else f"; allowed: {', '.join(sorted(options))}"
+
+
+def _check_kind(src: str, key: str, value: Any, kind: str) -> Any:
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _err(src, key, f"must be a number, got {value!r}")
+        return float(value)
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _err(src, key, f"must be an integer, got {value!r}")
+        return int(value)
+    if kind == "str":
+        if not isinstance(value, str):
+            raise _err(src, key, f"must be a string, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise _err(src, key, f"must be true or false, got {value!r}")
+        return value
+    if kind == "vec":
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return (float(value),)
+        if not isinstance(value, list) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise _err(src, key, f"must be a number or a list of numbers, got {value!r}")
+        return tuple(float(v) for v in value)
+    if kind == "list":
+        if not isinstance(value, list):
+            raise _err(src, key, "must be an array of tables ([[noise.windows]])")
+        return value
+    raise AssertionError(kind)
+
+
+def _parse(raw: dict, src: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for sec in raw:
+        if sec not in SCHEMA:
+            raise _err(src, sec, "unknown section" + _suggest(sec, SCHEMA))
+        if not isinstance(raw[sec], dict):
+            raise _err(src, sec, "must be a table, e.g. [" + sec + "]")
+    for sec, keys in SCHEMA.items():
+        table = raw.get(sec, {})
+        for key in table:
+            if key not in keys:
+                raise _err(src, f"{sec}.{key}", "unknown key" + _suggest(key, keys))
+        for key, (required, kind) in keys.items():
+            if key not in table:
+                if required:
+                    raise _err(src, f"{sec}.{key}", f"missing (required {kind})")
+                continue
+            out[f"{sec}.{key}"] = _check_kind(src, f"{sec}.{key}", table[key], kind)
+    windows = []
+    for i, w in enumerate(out.get("noise.windows", [])):
+        if not isinstance(w, dict):
+            raise _err(src, f"noise.windows[{i}]", "must be a table")
+        for key in w:
+            if key not in _WINDOW_KEYS:
+                raise _err(src, f"noise.windows[{i}].{key}", "unknown key" + _suggest(key, _WINDOW_KEYS))
+        for key in ("start_s", "end_s", "scale"):
+            if key not in w:
+                raise _err(src, f"noise.windows[{i}].{key}", "missing (required float)")
+        vals = {k: _check_kind(src, f"noise.windows[{i}].{k}", v, _WINDOW_KEYS[k]) for k, v in w.items()}
+        windows.append(NoiseWindow(**vals))
+    out["noise.windows"] = tuple(windows)
+    return out
+
+
+def _expand(src: str, key: str, vec: tuple[float, ...], n: int) -> tuple[float, ...]:
+    if len(vec) == 1:
+        return vec * n
+    if len(vec) != n:
+        raise _err(src, key, f"has {len(vec)} values, the robot needs {n} (or one for all)")
+    return vec
+
+
+def _validate_numbers(t: Task, src: str) -> None:
+    for key, v in (("triggers.delta_est", t.delta_est), ("triggers.delta_ctrl", t.delta_ctrl)):
+        if not (v >= 0) or math.isnan(v):
+            raise _err(src, key, f"must be >= 0 (0 means periodic), got {v}")
+    for key, v in (
+        ("robot.ts_s", t.ts_s),
+        ("scenario.duration_s", t.duration_s),
+        ("control.replan_period_s", t.replan_period_s),
+    ):
+        if not (v > 0) or not math.isfinite(v):
+            raise _err(src, key, f"must be > 0, got {v}")
+    if t.duration_s < t.ts_s:
+        raise _err(src, "scenario.duration_s", f"{t.duration_s} is shorter than one step ts_s={t.ts_s}")
+    for key, vec, strict in (
+        ("noise.process_std", t.process_std, False),
+        ("noise.measurement_std", t.measurement_std, True),
+        ("noise.initial_std", t.initial_std, True),
+        ("cost.control_weight", t.control_weight, False),
+        ("cost.terminal_weights", t.terminal_weights, False),
+    ):
+        bad = [v for v in vec if not (v > 0 if strict else v >= 0) or not math.isfinite(v)]
+        if bad:
+            raise _err(src, key, f"must be {'> 0' if strict else '>= 0'} and finite, got {bad[0]}")
+    if t.integrator not in ("euler", "rk4"):
+        raise _err(src, "robot.integrator", f"{t.integrator!r} is unknown; use 'euler' or 'rk4'")
+    if t.control_law not in ("predicted", "estimated"):
+        raise _err(src, "control.law", f"{t.control_law!r} is unknown; use 'predicted' (19) or 'estimated' (20)")
+    if t.measurement not in ("joint_positions", "ee_position"):
+        raise _err(src, "noise.measurement", f"{t.measurement!r} is unknown; use 'joint_positions' or 'ee_position'")
+    if t.float_format not in ("float32", "float64"):
+        raise _err(src, "wire.float_format", f"{t.float_format!r} is unknown; use 'float32' or 'float64'")
+    from evtele.divergence import DIVERGENCES
+
+    if t.divergence not in DIVERGENCES:
+        raise _err(src, "triggers.divergence", f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}")
+    for w in t.noise_windows:
+        if w.end_s < w.start_s or w.scale < 0:
+            raise _err(src, "noise.windows", f"window {w} needs end_s >= start_s and scale >= 0")
+
+
+def _resolve_robot(model: str, base: Path | None) -> str:
+    if model.endswith(".urdf") and base is not None and not Path(model).is_absolute():
+        return str((base / model).resolve())
+    return model
+
+
+def load_task(path: str | Path) -> Task:
+    """Read and validate a task file; errors name the file and the key."""
+    p = Path(path)
+    src = str(p)
+    if not p.is_file():
+        raise ConfigError(f"task file {src!r} does not exist; run 'evtele robots' to list the shipped tasks")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"task {src}: not valid TOML ({err}); fix the syntax") from err
+    v = _parse(raw, src)
+    robot_name = _resolve_robot(v["robot.model"], p.parent)
+    try:
+        robot = load_robot(robot_name, ts_s=v["robot.ts_s"], integrator=v.get("robot.integrator", "euler"))
+    except EvteleError as err:
+        raise ConfigError(f"task {src}: robot.model: {err}") from err
+    nx, nq, nu = robot.nx, robot.nq, robot.nu
+    ny = nq if v.get("noise.measurement", "joint_positions") == "joint_positions" else 3
+    t = Task(
+        name=v["task.name"],
+        description=v.get("task.description", ""),
+        robot=robot_name,
+        ts_s=v["robot.ts_s"],
+        integrator=v.get("robot.integrator", "euler"),
+        u_max=_expand(src, "robot.u_max", v["robot.u_max"], nu) if "robot.u_max" in v else None,
+        duration_s=v["scenario.duration_s"],
+        x0=_exact(src, "scenario.x0", v["scenario.x0"], nx),
+        x_goal=_exact(src, "scenario.x_goal", v["scenario.x_goal"], nx),
+        process_std=_expand(src, "noise.process_std", v["noise.process_std"], nx),
+        measurement=v.get("noise.measurement", "joint_positions"),
+        measurement_std=_expand(src, "noise.measurement_std", v["noise.measurement_std"], ny),
+        initial_std=_expand(src, "noise.initial_std", v["noise.initial_std"], nx),
+        noise_windows=v["noise.windows"],
+        control_weight=_expand(src, "cost.control_weight", v["cost.control_weight"], nu),
+        terminal_weights=_expand(src, "cost.terminal_weights", v["cost.terminal_weights"], nx),
+        delta_est=v["triggers.delta_est"],
+        delta_ctrl=v["triggers.delta_ctrl"],
+        divergence=v.get("triggers.divergence", "kl"),
+        replan_period_s=v["control.replan_period_s"],
+        control_law=v.get("control.law", "predicted"),
+        solver={k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("solver.")},
+        float_format=v.get("wire.float_format", "float32"),
+        source=src,
+    )
+    _validate_numbers(t, src)
+    return t
+
+
+def _exact(src: str, key: str, vec: tuple[float, ...], n: int) -> tuple[float, ...]:
+    if len(vec) != n:
+        raise _err(src, key, f"has {len(vec)} values, the robot's state (q, v) has {n}")
+    return vec
+
+
+def default_task(robot_name: str, **overrides: Any) -> Task:
+    """A documented default reach task for any robot in scope.
+
+    - start: the neutral configuration (all joints at 0, or the URDF's
+      neutral), at rest;
+    - goal: every joint moved by +0.5 rad (or +0.1 m for a prismatic joint),
+      clipped into the joint's position limits, at rest;
+    - torque limits from the URDF (effort 0 = none);
+    - duration 3 s, replanning every 0.5 s, Ts = 0.01 s;
+    - noise scaled to the robot: process STD 2e-4 on every state (as in the
+      paper), joint-angle measurement STD 0.01, the paper's 50x window over the
+      middle third of the episode;
+    - costs: 1e-4 u'u per step, terminal 1e4 on each joint angle and 1e3 on
+      each velocity (the paper's weights);
+    - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's).
+    """
+    robot = load_robot(robot_name)
+    q0 = robot.neutral_state()[: robot.nq]
+    lo = np.asarray(robot.model.lowerPositionLimit, dtype=float)
+    hi = np.asarray(robot.model.upperPositionLimit, dtype=float)
+    step = np.full(robot.nq, 0.5)
+    for jid in range(1, robot.model.njoints):
+        j = robot.model.joints[jid]
+        if "Prismatic" in j.shortname() or j.shortname().startswith("JointModelP"):
+            step[j.idx_q : j.idx_q + j.nq] = 0.1
+    qg = q0 + step
+    finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    margin = 0.05 * (hi - lo)
+    qg[finite] = np.clip(qg[finite], lo[finite] + margin[finite], hi[finite] - margin[finite])
+    nv, nq = robot.nv, robot.nq
+    duration = 3.0
+    t = Task(
+        name=f"{robot.name}-default-reach",
+        description="default reach task built from the model (see evtele.sim.task.default_task)",
+        robot=robot_name,
+        ts_s=0.01,
+        integrator="euler",
+        duration_s=duration,
+        x0=tuple(np.concatenate([q0, np.zeros(nv)]).tolist()),
+        x_goal=tuple(np.concatenate([qg, np.zeros(nv)]).tolist()),
+        process_std=(2e-4,) * (nq + nv),
+        measurement="joint_positions",
+        measurement_std=(0.01,) * nq,
+        initial_std=(1e-4,) * (nq + nv),
+        noise_windows=(NoiseWindow(duration / 3, 2 * duration / 3, 50.0, True),),
+        control_weight=(1e-4,) * nv,
+        terminal_weights=(1e4,) * nq + (1e3,) * nv,
+        delta_est=10.0,
+        delta_ctrl=1e-6,
+        divergence="kl",
+        replan_period_s=0.5,
+        control_law="predicted",
+        solver={"max_iters": 20},
+        source=f"default:{robot_name}",
+    )
+    return t.with_overrides(**overrides)
+
+
+def find_tasks(root: Path = SHIPPED_ROBOTS_DIR) -> dict[str, list[Path]]:
+    """Shipped task files per robot folder."""
+    out: dict[str, list[Path]] = {}
+    if root.is_dir():
+        for d in sorted(root.iterdir()):
+            tasks = sorted(d.glob("*.toml"))
+            if tasks:
+                out[d.name] = tasks
+    return out
