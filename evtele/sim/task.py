@@ -274,6 +274,8 @@ def load_task(path: str | Path) -> Task:
         raise ConfigError(f"task {src}: not valid TOML ({err}); fix the syntax") from err
     v = _parse(raw, src)
     robot_name = _resolve_robot(v["robot.model"], p.parent)
+    if not (v["robot.ts_s"] > 0) or not math.isfinite(v["robot.ts_s"]):
+        raise _err(src, "robot.ts_s", f"must be > 0, got {v['robot.ts_s']}")
     try:
         robot = load_robot(robot_name, ts_s=v["robot.ts_s"], integrator=v.get("robot.integrator", "euler"))
     except EvteleError as err:
