@@ -32,8 +32,14 @@ by the robot node and the operator node running in different threads.
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
+import tempfile
 import threading
+import xml.etree.ElementTree as ET
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -54,6 +60,8 @@ __all__ = [
 ]
 
 Integrator = Literal["euler", "rk4"]
+
+_log = logging.getLogger(__name__)
 
 #: Folder of the robot descriptions and task files that ship with evtele.
 SHIPPED_ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
@@ -387,13 +395,31 @@ def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMo
             f"URDF file {str(path)!r} has no <robot> element; is it a URDF?"
         )
     try:
-        model = pin.buildModelFromUrdf(str(path))
-    except Exception as err:  # pinocchio raises ValueError/RuntimeError with C++ text
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        ET.fromstring(path.read_bytes())
+    except ET.ParseError as err:
         raise RobotLoadError(
-            f"URDF file {str(path)!r} could not be parsed ({first}); fix the XML or the "
-            f"joint/link definitions"
+            f"URDF file {str(path)!r} is not well-formed XML ({err}); fix the XML"
         ) from err
+    with _native_stderr_captured() as native:
+        try:
+            model = pin.buildModelFromUrdf(str(path))
+        except Exception as err:  # pinocchio raises ValueError/RuntimeError with C++ text
+            failure = err
+        else:
+            failure = None
+    if failure is not None:
+        # urdfdom states the actual reason (which joint, which link) only on fd 2;
+        # the exception itself just says "does not contain a valid URDF model".
+        lines = native.text.splitlines()
+        reasons = [ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("Error:")]
+        first = str(failure).strip().splitlines()[0] if str(failure).strip() else ""
+        reason = reasons[0] if reasons else first or type(failure).__name__
+        raise RobotLoadError(
+            f"URDF file {str(path)!r} could not be parsed ({reason}); fix the joint/link "
+            f"definitions"
+        ) from failure
+    if native.text.strip():
+        _log.warning("URDF parser on %s: %s", path, " ".join(native.text.split()))
     pkg_dirs = [str(path.parent), str(path.parent.parent)]
     try:
         vis = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs)
@@ -403,6 +429,32 @@ def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMo
     except Exception:  # meshes not found: dynamics still work, only rendering needs them
         vis = col = None
     return model, vis, col
+
+
+class _CapturedText:
+    text: str = ""
+
+
+@contextlib.contextmanager
+def _native_stderr_captured() -> Iterator[_CapturedText]:
+    """Redirect the process-level stderr (fd 2) to a temporary file.
+
+    urdfdom reports through console_bridge straight to fd 2, bypassing
+    ``sys.stderr``; catching it keeps raw C++ text off the user's terminal and
+    lets the reason go into the error message. The text is available on the
+    yielded object once the block has exited.
+    """
+    captured = _CapturedText()
+    with tempfile.TemporaryFile() as tmp:
+        saved = os.dup(2)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            captured.text = tmp.read().decode(errors="replace")
 
 
 def _load_erd(name: str) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryModel]:
