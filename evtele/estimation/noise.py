@@ -67,7 +67,8 @@ class PiecewiseNoise(NoiseSchedule):
             if e < a or s < 0:
                 raise ConfigError(f"noise window ({a}, {e}, {s}) needs k_end >= k_start, scale >= 0")
         object.__setattr__(self, "windows", ws)
-        self._cache: dict[float, np.ndarray] = {}
+        # frozen dataclass: set the (private, mutable) cache the way the fields are set
+        object.__setattr__(self, "_cache", {})
 
     def scale_at(self, k: int) -> float:
         for a, e, s in self.windows:
