@@ -1,0 +1,413 @@
+"""The transport interface: a link with a robot endpoint and an operator endpoint.
+
+A :class:`Transport` owns the codec, the accounting and the bookkeeping that
+:meth:`Transport.sync` needs; an :class:`Endpoint` is one side of the link
+(Fig. 3: the robot sends estimates, the operator sends policies). The base
+classes own the public loop -- sequence numbers, encoding, what the peer will
+decode, rejection counting, acknowledgements -- and a subclass only fills the
+hooks that move bytes (:meth:`Endpoint._transmit`, :meth:`Endpoint._transmit_ack`)
+and reports its frames (:meth:`Transport._frame_totals`).
+
+Nothing that arrives can crash an endpoint: bytes that fail to decode, come on
+the wrong channel or repeat the last sequence number are dropped and counted
+under a reason (:attr:`Transport.rejections`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, ClassVar, Literal, TypeAlias
+
+from evtele.errors import TransportError
+from evtele.transport.timing import CanBitTiming, LinkModel, bus_load
+from evtele.wire import (
+    AckMsg,
+    Codec,
+    EstimateMsg,
+    FloatFormat,
+    MsgType,
+    PolicyMsg,
+    WireFormatError,
+)
+
+__all__ = [
+    "SIDES",
+    "Side",
+    "Kind",
+    "Endpoint",
+    "Transport",
+    "SendRecord",
+    "Rejections",
+    "DEFAULT_MAX_MESSAGE_BYTES",
+]
+
+Side: TypeAlias = Literal["robot", "operator"]
+Kind: TypeAlias = Literal["est", "ctrl"]  # robot -> operator, operator -> robot
+SIDES: tuple[Side, Side] = ("robot", "operator")
+DEFAULT_MAX_MESSAGE_BYTES = 1 << 24  # 16 MiB; a UR5 policy over 2000 steps in float64 is 1.2 MB
+
+_SENDS: dict[str, Kind] = {"robot": "est", "operator": "ctrl"}
+_MSG_CLASS: dict[Kind, type] = {"est": EstimateMsg, "ctrl": PolicyMsg}
+_MSG_TYPE: dict[Kind, MsgType] = {"est": MsgType.ESTIMATE, "ctrl": MsgType.POLICY}
+_ACK_TYPE: dict[Kind, MsgType] = {"est": MsgType.ACK_ESTIMATE, "ctrl": MsgType.ACK_POLICY}
+
+
+@dataclass(frozen=True)
+class SendRecord:
+    """Accounting of one sent message (frames and bus time from the link model)."""
+
+    kind: Kind
+    seq: int
+    step: int  # the estimate's step, or the policy's k0
+    payload_bytes: int
+    frames: int  # data + flow-control frames, plus the ack frame if acks are on
+    bus_time_s: float
+
+
+class Rejections:
+    """Thread-safe counter of rejected input, by reason."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+
+    def add(self, reason: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[reason] += n
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+    def by_reason(self) -> dict[str, int]:
+        with self._lock:
+            return dict(sorted(self._counts.items()))
+
+
+class _Ledger:
+    """Messages sent and not yet delivered (or, with acks, not yet acknowledged)."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self._pending: dict[tuple[Kind, int], str] = {}  # -> "sent" | "delivered"
+
+    def sent(self, kind: Kind, seq: int) -> None:
+        with self.cond:
+            self._pending[(kind, seq)] = "sent"
+
+    def delivered(self, kind: Kind, seq: int, need_ack: bool) -> None:
+        with self.cond:
+            if (kind, seq) in self._pending:
+                if need_ack:
+                    self._pending[(kind, seq)] = "delivered"
+                else:
+                    del self._pending[(kind, seq)]
+            self.cond.notify_all()
+
+    def acked(self, kind: Kind, seq: int) -> bool:
+        with self.cond:
+            known = self._pending.pop((kind, seq), None) is not None
+            self.cond.notify_all()
+            return known
+
+    def pending(self) -> dict[tuple[Kind, int], str]:
+        with self.cond:
+            return dict(self._pending)
+
+    def forget(self, keys: list[tuple[Kind, int]]) -> None:
+        with self.cond:
+            for key in keys:
+                self._pending.pop(key, None)
+
+    def wait(self, timeout_s: float) -> None:
+        with self.cond:
+            if self._pending:
+                self.cond.wait(timeout_s)
+
+
+class Endpoint(ABC):
+    """One side of the link. The robot sends :class:`EstimateMsg`, the operator :class:`PolicyMsg`."""
+
+    def __init__(self, transport: Transport, side: Side) -> None:
+        self.side: Side = side
+        self.sends: Kind = _SENDS[side]
+        self.receives: Kind = "ctrl" if self.sends == "est" else "est"
+        self._transport = transport
+        self._send_lock = threading.Lock()
+        self._inbox_lock = threading.Lock()
+        self._inbox: deque[EstimateMsg | PolicyMsg] = deque()
+        self._next_seq = 0
+        self._last_accepted_seq: int | None = None
+        self.last_sent: SendRecord | None = None
+
+    # ----------------------------------------------------------- public API
+    def send(self, msg: EstimateMsg | PolicyMsg) -> EstimateMsg | PolicyMsg:
+        """Send ``msg``; returns the message exactly as the peer decodes it.
+
+        The returned message is what went over the wire (e.g. rounded to
+        float32, covariance symmetrised from its upper triangle); a node
+        keeps that, not its own ``msg``, so both sides hold the same thing.
+        Non-blocking: use :meth:`Transport.sync` to wait for delivery.
+        """
+        expected = _MSG_CLASS[self.sends]
+        if not isinstance(msg, expected):
+            raise TransportError(
+                f"the {self.side} endpoint sends {expected.__name__}, not {type(msg).__name__}"
+            )
+        t = self._transport
+        t._check_open()
+        size = t.codec.encoded_size(msg)
+        if size > t.max_message_bytes:
+            raise TransportError(
+                f"{type(msg).__name__} of {size} bytes exceeds max_message_bytes={t.max_message_bytes}"
+            )
+        with self._send_lock:
+            seq = self._next_seq
+            data, received = t.codec.roundtrip(msg, seq)
+            self._next_seq = (seq + 1) & 0xFFFF
+            cost = t.link_model.cost(len(data))
+            step = msg.step if isinstance(msg, EstimateMsg) else msg.k0
+            record = SendRecord(self.sends, seq, step, len(data), cost.frames, cost.bus_time_s)
+            t._record(record)
+            self.last_sent = record
+            self._transmit(data)
+        assert isinstance(received, EstimateMsg | PolicyMsg)
+        return received
+
+    def receive(self) -> list[EstimateMsg | PolicyMsg]:
+        """Everything that has arrived since the last call, oldest first (non-blocking)."""
+        with self._inbox_lock:
+            out = list(self._inbox)
+            self._inbox.clear()
+        return out
+
+    # ------------------------------------------------- hooks for subclasses
+    @abstractmethod
+    def _transmit(self, data: bytes) -> None:
+        """Put one encoded estimate/policy on the link towards the peer."""
+
+    @abstractmethod
+    def _transmit_ack(self, data: bytes) -> None:
+        """Put one encoded acknowledgement on the link towards the peer."""
+
+    def _close(self) -> None:  # noqa: B027 - optional hook
+        """Release what the endpoint holds (threads, buses)."""
+
+    # ------------------------------------------ called when bytes arrive
+    def _on_payload(self, data: bytes) -> None:
+        """A complete estimate/policy payload arrived for this endpoint."""
+        t = self._transport
+        try:
+            packet = t.codec.unpack(data)
+        except WireFormatError as err:
+            t.rejections.add(err.reason)
+            return
+        if packet.msg_type != _MSG_TYPE[self.receives]:
+            t.rejections.add("wrong_type")
+            return
+        if packet.seq == self._last_accepted_seq:
+            # A repeat (e.g. a retransmission after a lost ack): confirm, do not deliver twice.
+            t.rejections.add("duplicate")
+            self._ack(packet.seq)
+            return
+        self._last_accepted_seq = packet.seq
+        assert isinstance(packet.msg, EstimateMsg | PolicyMsg)
+        with self._inbox_lock:
+            self._inbox.append(packet.msg)
+        t._ledger.delivered(self.receives, packet.seq, need_ack=t.acks)
+        self._ack(packet.seq)
+
+    def _ack(self, seq: int) -> None:
+        t = self._transport
+        if t.acks:
+            self._transmit_ack(t.codec.encode(AckMsg(_MSG_TYPE[self.receives], seq)))
+
+    def _on_ack_bytes(self, data: bytes) -> None:
+        """An acknowledgement frame arrived for this endpoint."""
+        t = self._transport
+        try:
+            packet = t.codec.unpack(data)
+        except WireFormatError as err:
+            t.rejections.add(err.reason)
+            return
+        if packet.msg_type != _ACK_TYPE[self.sends]:
+            t.rejections.add("wrong_type")
+            return
+        if not t._ledger.acked(self.sends, packet.seq):
+            t.rejections.add("unexpected_ack")
+
+
+class Transport(ABC):
+    """A link between a robot endpoint and an operator endpoint.
+
+    Options common to all transports: ``float_format`` ("float32" or
+    "float64", what the codec writes), ``acks`` (the receiver acknowledges
+    every accepted message), ``max_message_bytes`` (larger messages are
+    refused by the sender and by the receiver), and the link model used for
+    accounting (``timing``, ``blocksize``).
+    """
+
+    name: ClassVar[str]
+    #: "model": frames and bus time come from the link model; "observed": counted on the bus.
+    bus_time_source: ClassVar[str] = "model"
+
+    def __init__(
+        self,
+        *,
+        float_format: FloatFormat = "float32",
+        acks: bool = True,
+        timing: CanBitTiming | None = None,
+        blocksize: int = 0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        try:
+            self.codec = Codec(float_format)
+        except WireFormatError as err:
+            raise TransportError(str(err)) from err
+        if not 0 <= blocksize <= 0xFF:
+            raise TransportError(f"blocksize must be 0..255, got {blocksize}")
+        self.link_model = LinkModel(timing or CanBitTiming(), blocksize=blocksize, acks=acks)
+        self.max_message_bytes = int(max_message_bytes)
+        self.rejections = Rejections()
+        self._ledger = _Ledger()
+        self._records_lock = threading.Lock()
+        self._records: list[SendRecord] = []
+        self._endpoints: dict[str, Endpoint] = {}
+        self._closed = False
+
+    @property
+    def acks(self) -> bool:
+        return self.link_model.acks
+
+    @property
+    def float_format(self) -> FloatFormat:
+        return self.codec.float_format
+
+    @property
+    def records(self) -> tuple[SendRecord, ...]:
+        """One :class:`SendRecord` per message sent so far, in sending order."""
+        with self._records_lock:
+            return tuple(self._records)
+
+    def endpoint(self, side: Side) -> Endpoint:
+        """The ``"robot"`` or ``"operator"`` endpoint (the same object on every call)."""
+        if side not in SIDES:
+            raise TransportError(f"unknown side {side!r}; the sides are {', '.join(SIDES)}")
+        return self._endpoints[side]
+
+    def sync(self, timeout_s: float = 60.0) -> None:
+        """Lockstep barrier: return once every message sent so far is delivered or rejected.
+
+        With acks on, delivered means acknowledged too, so the accounting is
+        complete when this returns. A message that the link lost or the
+        receiver rejected is counted under ``"lost"`` once the link has gone
+        idle. Raises :class:`TransportError` if neither happens in ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            pending = self._ledger.pending()
+            if not pending:
+                return
+            if self._link_idle():
+                pending = self._ledger.pending()
+                for state in pending.values():
+                    self.rejections.add("lost" if state == "sent" else "ack_lost")
+                self._ledger.forget(list(pending))
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                shown = ", ".join(f"{kind} seq {seq} ({state})" for (kind, seq), state in pending.items())
+                raise TransportError(
+                    f"sync timed out after {timeout_s} s with {len(pending)} message(s) in flight: {shown}"
+                )
+            self._ledger.wait(min(remaining, 0.02))
+
+    def stats(self, episode_duration_s: float | None = None) -> dict[str, Any]:
+        """Episode accounting (the summary.json transport keys and a few more).
+
+        ``frames_est``/``bus_time_est_s`` cover the robot-to-operator link
+        (estimate frames, their flow control and acks), ``*_ctrl`` the
+        operator-to-robot link. ``bus_load`` is their bus time over
+        ``episode_duration_s`` (``None`` without a duration). ``rejected``
+        is the number of rejected inputs, ``rejected_by_reason`` its breakdown.
+        """
+        totals = self._frame_totals()
+        records = self.records
+        bus_time = totals["est"][1] + totals["ctrl"][1]
+        timing = self.link_model.timing
+        return {
+            "transport": self.name,
+            "float_format": self.float_format,
+            "frames_est": totals["est"][0],
+            "frames_ctrl": totals["ctrl"][0],
+            "bus_time_est_s": totals["est"][1],
+            "bus_time_ctrl_s": totals["ctrl"][1],
+            "bus_load": None if episode_duration_s is None else bus_load(bus_time, episode_duration_s),
+            "rejected": self.rejections.total,
+            "rejected_by_reason": self.rejections.by_reason(),
+            "messages_est": sum(r.kind == "est" for r in records),
+            "messages_ctrl": sum(r.kind == "ctrl" for r in records),
+            "payload_bytes_est": sum(r.payload_bytes for r in records if r.kind == "est"),
+            "payload_bytes_ctrl": sum(r.payload_bytes for r in records if r.kind == "ctrl"),
+            "frames_other": totals["other"][0],
+            "bus_time_other_s": totals["other"][1],
+            "bus_time_source": self.bus_time_source,
+            "fd": timing.fd,
+            "bitrate": timing.bitrate,
+            "data_bitrate": timing.data_bitrate if timing.fd else None,
+            "acks": self.acks,
+            "episode_duration_s": episode_duration_s,
+        }
+
+    def write_artifacts(self, out_dir: str | Path) -> list[Path]:
+        """Write what the transport recorded into ``out_dir``; returns the files written."""
+        return []
+
+    def close(self) -> None:
+        """Stop the endpoints and release their resources; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for ep in self._endpoints.values():
+            ep._close()
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ------------------------------------------------- hooks for subclasses
+    def _frame_totals(self) -> dict[str, tuple[int, float]]:
+        """``{"est"|"ctrl"|"other": (frames, bus_time_s)}``; by default from the link model."""
+        totals = {"est": [0, 0.0], "ctrl": [0, 0.0], "other": [0, 0.0]}
+        for r in self.records:
+            totals[r.kind][0] += r.frames
+            totals[r.kind][1] += r.bus_time_s
+        return {k: (int(v[0]), float(v[1])) for k, v in totals.items()}
+
+    def _link_idle(self) -> bool:
+        """True when nothing more can arrive (what is still pending is lost)."""
+        return True
+
+    # ------------------------------------------------------------ helpers
+    def _check_open(self) -> None:
+        if self._closed:
+            raise TransportError(f"the {self.name} transport is closed")
+
+    def _record(self, record: SendRecord) -> None:
+        with self._records_lock:
+            self._records.append(record)
+        self._ledger.sent(record.kind, record.seq)

@@ -1,0 +1,395 @@
+"""CAN transport: python-can for the bus, can-isotp for segmentation.
+
+Each endpoint is what a node would run on hardware: its own bus object, its
+own :class:`can.Notifier` thread, one :class:`isotp.NotifierBasedCanStack` for
+the messages it sends and one for those it receives, and a thread that
+decodes completed payloads. A third bus object, the monitor, listens to the
+whole channel like a bus analyser: it writes the candump log and counts every
+frame for the accounting.
+
+``interface="virtual"`` (the default) is python-can's in-process bus; each
+transport gets a channel name of its own, so parallel episodes or tests never
+see each other's traffic. ``interface="socketcan"`` with ``channel="vcan0"``
+(or ``can0``) uses the kernel's bus; its bit rates are set outside Python
+(``ip link set can0 type can bitrate ...``) and here only feed the timing
+model.
+
+Identifiers, frame layout and the bus-time model are in ``interfaces/PROTOCOL.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import can
+import isotp
+
+from evtele.errors import TransportError
+from evtele.transport import ids
+from evtele.transport.base import DEFAULT_MAX_MESSAGE_BYTES, Endpoint, Side, Transport
+from evtele.transport.canlog import LogEntry, read_can_log, read_can_log_entries
+from evtele.transport.segmentation import PAD_BYTE
+from evtele.transport.timing import CanBitTiming, Stuffing
+from evtele.wire import FloatFormat
+
+__all__ = ["CanTransport", "CanEndpoint", "read_can_log", "read_can_log_entries", "LogEntry"]
+
+_log = logging.getLogger(__name__)
+_ISOTP_LOGGER = f"{__name__}.isotp"
+_NOTIFIER_TIMEOUT_S = 0.05  # how long a notifier thread blocks in recv (bounds close())
+_QUIET_S = 0.25  # link idle this long, with nothing half-done, means nothing more will arrive
+
+# can-isotp reports protocol violations through its error handler; these are
+# the reasons they are counted under (see PROTOCOL.md, "Rejection reasons").
+_ISOTP_REASONS = {
+    "InvalidCanDataError": "isotp_bad_frame",
+    "MissingEscapeSequenceError": "isotp_bad_frame",
+    "ChangingInvalidRXDLError": "isotp_bad_frame",
+    "InvalidCanFdFirstFrameRXDL": "isotp_bad_frame",
+    "UnexpectedConsecutiveFrameError": "isotp_unexpected_cf",
+    "WrongSequenceNumberError": "isotp_sequence",
+    "ReceptionInterruptedWithSingleFrameError": "isotp_interrupted",
+    "ReceptionInterruptedWithFirstFrameError": "isotp_interrupted",
+    "ConsecutiveFrameTimeoutError": "isotp_timeout",
+    "FrameTooLongError": "isotp_too_long",
+    "UnexpectedFlowControlError": "isotp_unexpected_fc",
+    "FlowControlTimeoutError": "isotp_fc_timeout",
+    "OverflowError": "isotp_overflow",
+    "UnsupportedWaitFrameError": "isotp_wait",
+    "MaximumWaitFrameReachedError": "isotp_wait",
+}
+
+# (tx data id, rx flow-control id) of the stack that sends, per link
+_SENDER_ADDR = {"est": (ids.EST_DATA, ids.EST_FC), "ctrl": (ids.CTRL_DATA, ids.CTRL_FC)}
+_ACK_ID = {"est": ids.EST_ACK, "ctrl": ids.CTRL_ACK}
+
+
+class CanEndpoint(Endpoint):
+    """One node on the CAN bus, with its own bus object and threads."""
+
+    def __init__(self, transport: CanTransport, side: Side) -> None:
+        super().__init__(transport, side)
+        self._can = transport
+        self._stop = threading.Event()
+        self.bus = transport._open_bus()
+        try:
+            self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=_NOTIFIER_TIMEOUT_S)
+            tx_data, tx_fc = _SENDER_ADDR[self.sends]
+            rx_data, rx_fc = _SENDER_ADDR[self.receives]
+            self._tx_stack = self._make_stack(txid=tx_data, rxid=tx_fc, role="tx")
+            self._rx_stack = self._make_stack(txid=rx_fc, rxid=rx_data, role="rx")
+            self._ack_rx_id = _ACK_ID[self.sends]
+            self._ack_tx_id = _ACK_ID[self.receives]
+            self._tx_stack.start()
+            self._rx_stack.start()
+            self._rx_thread = threading.Thread(
+                target=self._rx_loop, name=f"evtele-can-{side}-rx", daemon=True
+            )
+            self._rx_thread.start()
+        except Exception:
+            self._close()
+            raise
+
+    def _make_stack(self, *, txid: int, rxid: int, role: str) -> isotp.NotifierBasedCanStack:
+        address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
+        return isotp.NotifierBasedCanStack(
+            self.bus,
+            self.notifier,
+            address=address,
+            error_handler=functools.partial(self._on_isotp_error, role),
+            params=self._can._isotp_params(),
+        )
+
+    # ------------------------------------------------------------ sending
+    def _transmit(self, data: bytes) -> None:
+        try:
+            self._tx_stack.send(data)
+        except (RuntimeError, ValueError) as err:
+            raise TransportError(f"{self.side}: ISO-TP refused a {len(data)}-byte message: {err}") from err
+
+    def _transmit_ack(self, data: bytes) -> None:
+        fd = self._can.link_model.timing.fd
+        frame = can.Message(
+            arbitration_id=self._ack_tx_id,
+            data=data,
+            is_extended_id=False,
+            is_fd=fd,
+            bitrate_switch=fd and self._can.link_model.timing.brs,
+        )
+        try:
+            self.bus.send(frame)
+        except can.CanError as err:
+            _log.warning("%s: could not send an ack: %s", self.side, err)
+
+    # ---------------------------------------------------------- receiving
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            payload = self._rx_stack.recv(block=True, timeout=_NOTIFIER_TIMEOUT_S)
+            if payload is None:
+                continue
+            try:
+                self._on_payload(bytes(payload))
+            except Exception:  # a bug must not kill the receive thread
+                _log.exception("%s: unexpected error while decoding a payload", self.side)
+                self._transport.rejections.add("internal_error")
+
+    def _on_frame(self, msg: can.Message) -> None:
+        # Runs on the notifier thread; the ISO-TP stacks have their own listeners.
+        if msg.arbitration_id != self._ack_rx_id or msg.is_extended_id:
+            return
+        try:
+            self._on_ack_bytes(bytes(msg.data))
+        except Exception:
+            _log.exception("%s: unexpected error while decoding an ack", self.side)
+            self._transport.rejections.add("internal_error")
+
+    def _on_isotp_error(self, role: str, error: Exception) -> None:
+        self._transport.rejections.add(_ISOTP_REASONS.get(type(error).__name__, "isotp_other"))
+
+    def _busy(self) -> bool:
+        return (
+            self._tx_stack.transmitting()
+            or self._rx_stack.is_rx_active()
+            or self._rx_stack.available()
+        )
+
+    def _close(self) -> None:
+        self._stop.set()
+        for name in ("_tx_stack", "_rx_stack"):
+            stack = getattr(self, name, None)
+            if stack is not None:
+                stack.stop()
+        thread = getattr(self, "_rx_thread", None)
+        if thread is not None:
+            thread.join(timeout=1.0)
+        notifier = getattr(self, "notifier", None)
+        if notifier is not None:
+            notifier.stop(timeout=1.0)
+        self.bus.shutdown()
+
+
+class _BusMonitor:
+    """Listens to the whole channel: writes the log and counts frames per link."""
+
+    def __init__(self, transport: CanTransport, log_path: Path) -> None:
+        self._transport = transport
+        self._timing = transport.link_model.timing
+        self._lock = threading.Lock()
+        self._totals: dict[str, list[float]] = {"est": [0, 0.0], "ctrl": [0, 0.0], "other": [0, 0.0]}
+        self._frame_time: dict[tuple[int, bool, bool], float] = {}
+        self.last_frame = time.monotonic()
+        self.bus = transport._open_bus()
+        try:
+            self.writer = can.Logger(str(log_path))
+            self.notifier = can.Notifier(self.bus, [self._on_frame, self.writer], timeout=_NOTIFIER_TIMEOUT_S)
+        except Exception:
+            self.bus.shutdown()
+            raise
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.last_frame = time.monotonic()
+        link = None if msg.is_extended_id or msg.is_error_frame else ids.link_of_id(msg.arbitration_id)
+        key = (len(msg.data), bool(msg.is_fd), bool(msg.bitrate_switch))
+        duration = self._frame_time.get(key)
+        if duration is None:
+            n = min(len(msg.data), 64 if msg.is_fd else 8)
+            duration = self._timing.frame_time_s(n, fd=msg.is_fd, brs=msg.bitrate_switch)
+            self._frame_time[key] = duration
+        with self._lock:
+            totals = self._totals[link or "other"]
+            totals[0] += 1
+            totals[1] += duration
+        if link is None:
+            self._transport.rejections.add("unknown_id")
+
+    def totals(self) -> dict[str, tuple[int, float]]:
+        with self._lock:
+            return {k: (int(v[0]), float(v[1])) for k, v in self._totals.items()}
+
+    def drained(self) -> bool:
+        queue = getattr(self.bus, "queue", None)  # the virtual bus exposes its receive queue
+        backlog = queue.qsize() if queue is not None else 0
+        return backlog == 0 and time.monotonic() - self.last_frame > 2 * _NOTIFIER_TIMEOUT_S
+
+    def flush(self) -> None:
+        file = getattr(self.writer, "file", None)
+        if file is not None and not file.closed:
+            file.flush()
+
+    def close(self) -> None:
+        self.notifier.stop(timeout=1.0)  # stops (and closes) the log writer too
+        self.bus.shutdown()
+
+
+class CanTransport(Transport):
+    """The ``can`` transport.
+
+    Options (besides ``float_format``, ``acks``, ``blocksize``, ``max_message_bytes``):
+
+    - ``fd``: CAN FD frames (64 bytes) instead of classic (8 bytes);
+    - ``bitrate``, ``data_bitrate``, ``brs``, ``stuffing``: the bit-timing model;
+    - ``interface``: ``"virtual"`` or ``"socketcan"``; ``None`` picks socketcan
+      when a ``channel`` is named, else virtual;
+    - ``channel``: bus channel; ``None`` on the virtual bus makes a unique one;
+    - ``log_path``: write the candump log there live (else to a temporary file
+      that :meth:`write_artifacts` copies to ``out_dir/can.log``);
+    - ``stmin``: ISO-TP separation time the receiver asks for (ms, 0..127);
+    - ``isotp_timeout_s``: ISO-TP N_Bs/N_Cr timeout (flow control and
+      consecutive frames).
+    """
+
+    name = "can"
+    bus_time_source = "observed"
+
+    def __init__(
+        self,
+        *,
+        fd: bool = False,
+        bitrate: int = 500_000,
+        data_bitrate: int = 2_000_000,
+        brs: bool = True,
+        stuffing: Stuffing = "worst",
+        interface: str | None = None,
+        channel: str | None = None,
+        float_format: FloatFormat = "float32",
+        log_path: str | Path | None = None,
+        acks: bool = True,
+        blocksize: int = 0,
+        stmin: int = 0,
+        isotp_timeout_s: float = 1.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        try:
+            timing = CanBitTiming(
+                bitrate=bitrate, data_bitrate=data_bitrate, fd=fd, brs=brs, stuffing=stuffing
+            )
+        except ValueError as err:
+            raise TransportError(f"invalid bus timing: {err}") from err
+        super().__init__(
+            float_format=float_format,
+            acks=acks,
+            timing=timing,
+            blocksize=blocksize,
+            max_message_bytes=max_message_bytes,
+        )
+        if interface is None:
+            interface = "socketcan" if channel else "virtual"
+        if interface not in ("virtual", "socketcan"):
+            raise TransportError(f"unknown CAN interface {interface!r}; use 'virtual' or 'socketcan'")
+        if interface == "socketcan" and not channel:
+            raise TransportError("the socketcan interface needs a channel, e.g. channel='vcan0'")
+        if not 0 <= stmin <= 127:
+            raise TransportError(f"stmin must be 0..127 ms, got {stmin}")
+        if isotp_timeout_s <= 0:
+            raise TransportError("isotp_timeout_s must be positive")
+        self.interface = interface
+        self.channel = channel or f"evtele-{uuid.uuid4().hex[:12]}"
+        self._stmin = stmin
+        self._isotp_timeout_ms = max(1, round(isotp_timeout_s * 1000))
+        self._tmpdir: tempfile.TemporaryDirectory[str] | None = None
+        if log_path is None:
+            self._tmpdir = tempfile.TemporaryDirectory(prefix="evtele-can-")
+            self.log_path = Path(self._tmpdir.name) / "can.log"
+        else:
+            self.log_path = Path(log_path)
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._monitor: _BusMonitor | None = None
+        self._idle_since: float | None = None
+        try:
+            self._monitor = _BusMonitor(self, self.log_path)
+            for side in ("robot", "operator"):
+                self._endpoints[side] = CanEndpoint(self, side)  # type: ignore[arg-type]
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------ plumbing
+    def _open_bus(self) -> can.BusABC:
+        kwargs: dict[str, Any] = {
+            "interface": self.interface,
+            "channel": self.channel,
+            "receive_own_messages": False,
+            "fd": self.link_model.timing.fd,
+            "ignore_config": True,
+        }
+        if self.interface == "virtual":
+            # Unbounded: a full queue would block the sender; every bus here is drained by a notifier.
+            kwargs["rx_queue_size"] = 0
+            kwargs["protocol"] = can.CanProtocol.CAN_FD if self.link_model.timing.fd else can.CanProtocol.CAN_20
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as err:
+            raise TransportError(
+                f"cannot open CAN interface {self.interface!r} channel {self.channel!r}: {err}"
+            ) from err
+
+    def _isotp_params(self) -> dict[str, Any]:
+        timing = self.link_model.timing
+        return {
+            "stmin": self._stmin,
+            "blocksize": self.link_model.blocksize,
+            "tx_data_length": 64 if timing.fd else 8,
+            "tx_data_min_length": 8,
+            "tx_padding": PAD_BYTE,
+            "can_fd": timing.fd,
+            "bitrate_switch": timing.fd and timing.brs,
+            "max_frame_size": self.max_message_bytes,
+            "rx_flowcontrol_timeout": self._isotp_timeout_ms,
+            "rx_consecutive_frame_timeout": self._isotp_timeout_ms,
+            "wftmax": 0,
+            "blocking_send": False,
+            "logger_name": _ISOTP_LOGGER,
+        }
+
+    def _frame_totals(self) -> dict[str, tuple[int, float]]:
+        if self._monitor is None:
+            return super()._frame_totals()
+        self._wait_monitor()
+        return self._monitor.totals()
+
+    def _wait_monitor(self, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self._monitor is not None and not self._monitor.drained() and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def _link_idle(self) -> bool:
+        # Called repeatedly by sync(): idle only once no endpoint has anything
+        # half-done and the bus has been silent for _QUIET_S.
+        assert self._monitor is not None
+        now = time.monotonic()
+        busy = any(ep._busy() for ep in self._endpoints.values() if isinstance(ep, CanEndpoint))
+        if busy or now - self._monitor.last_frame < _QUIET_S:
+            self._idle_since = None
+            return False
+        if self._idle_since is None:
+            self._idle_since = now
+        return now - self._idle_since >= _QUIET_S
+
+    # ------------------------------------------------------------ public
+    def write_artifacts(self, out_dir: str | Path) -> list[Path]:
+        """Write the candump log as ``out_dir/can.log`` (unless it is logged there live)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        target = out / "can.log"
+        if self._monitor is not None:
+            self._wait_monitor()
+            self._monitor.flush()
+        if target.resolve() != self.log_path.resolve():
+            shutil.copyfile(self.log_path, target)
+        return [target]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        super().close()  # endpoints first: nothing new goes on the bus
+        if self._monitor is not None:
+            self._wait_monitor()
+            self._monitor.close()

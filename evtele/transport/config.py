@@ -1,0 +1,123 @@
+"""Command-line transport options mapped to :func:`~evtele.transport.create_transport` arguments.
+
+The CLI owns its parser; this module only says what the transport options
+are and how they become keyword arguments::
+
+    parser = argparse.ArgumentParser()
+    add_transport_arguments(parser)
+    args = parser.parse_args(["--transport", "can", "--can-fd", "--bitrate", "1M"])
+    options = TransportOptions.from_args(args)
+    transport = create_transport(options.name, **options.kwargs(out_dir))
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from evtele.errors import ConfigError
+
+__all__ = ["TransportOptions", "add_transport_arguments", "parse_bitrate"]
+
+_SUFFIX = {"k": 1_000, "m": 1_000_000}
+
+
+def parse_bitrate(text: str) -> int:
+    """``"500000"``, ``"500k"`` or ``"2M"`` -> bit/s."""
+    raw = text.strip().lower().removesuffix("bit/s").removesuffix("bps")
+    factor = _SUFFIX.get(raw[-1:], 1)
+    number = raw[:-1] if raw[-1:] in _SUFFIX else raw
+    try:
+        value = float(number) * factor
+    except ValueError:
+        raise ConfigError(f"bit rate {text!r} is not a number like 500000, 500k or 2M") from None
+    if value <= 0 or value != int(value):
+        raise ConfigError(f"bit rate {text!r} must be a positive whole number of bit/s")
+    return int(value)
+
+
+def _bitrate_arg(text: str) -> int:
+    try:
+        return parse_bitrate(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+@dataclass(frozen=True)
+class TransportOptions:
+    """The transport a run asks for.
+
+    ``interface=None`` means: socketcan if a ``channel`` is named, else the
+    in-process virtual bus. For the memory transport the bus options only
+    describe the modelled bus its accounting reports.
+    """
+
+    name: str = "memory"
+    fd: bool = False
+    bitrate: int = 500_000
+    data_bitrate: int = 2_000_000
+    interface: Literal["virtual", "socketcan"] | None = None
+    channel: str | None = None
+    float_format: Literal["float32", "float64"] = "float32"
+
+    def __post_init__(self) -> None:
+        if self.name != "can" and (self.interface is not None or self.channel is not None):
+            raise ConfigError("--can-interface/--can-channel need --transport can")
+        if self.interface == "socketcan" and not self.channel:
+            raise ConfigError("--can-interface socketcan needs --can-channel, e.g. vcan0 or can0")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> TransportOptions:
+        """From a namespace parsed with :func:`add_transport_arguments`."""
+        return cls(
+            name=args.transport,
+            fd=args.can_fd,
+            bitrate=args.bitrate,
+            data_bitrate=args.data_bitrate,
+            interface=args.can_interface,
+            channel=args.can_channel,
+            float_format=args.float_format,
+        )
+
+    def kwargs(self, out_dir: str | Path | None = None) -> dict[str, Any]:
+        """Keyword arguments for ``create_transport(self.name, ...)``.
+
+        With ``out_dir``, the CAN transport logs live into ``out_dir/can.log``.
+        """
+        options: dict[str, Any] = {
+            "fd": self.fd,
+            "bitrate": self.bitrate,
+            "data_bitrate": self.data_bitrate,
+            "float_format": self.float_format,
+        }
+        if self.name == "can":
+            options["interface"] = self.interface
+            options["channel"] = self.channel
+            options["log_path"] = None if out_dir is None else Path(out_dir) / "can.log"
+        return options
+
+
+def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--transport``, ``--can-fd``, ``--bitrate``, ``--data-bitrate``,
+    ``--can-interface``, ``--can-channel`` and ``--float-format`` to ``parser``."""
+    group = parser.add_argument_group("transport")
+    group.add_argument("--transport", default="memory", help="memory (default) or can")
+    group.add_argument("--can-fd", action="store_true", help="CAN FD frames (64 bytes) instead of classic")
+    group.add_argument(
+        "--bitrate", type=_bitrate_arg, default=500_000, help="nominal bit rate, e.g. 500k (default), 1M"
+    )
+    group.add_argument(
+        "--data-bitrate", type=_bitrate_arg, default=2_000_000, help="CAN FD data-phase bit rate (default 2M)"
+    )
+    group.add_argument(
+        "--can-interface",
+        choices=("virtual", "socketcan"),
+        default=None,
+        help="virtual (in-process, default) or socketcan",
+    )
+    group.add_argument("--can-channel", default=None, help="e.g. vcan0 or can0 (implies socketcan)")
+    group.add_argument(
+        "--float-format", choices=("float32", "float64"), default="float32", help="numbers on the wire"
+    )
