@@ -1,0 +1,200 @@
+"""Run many episodes of one task in parallel processes, skipping those already stored.
+
+Workers are started with the ``spawn`` context (Pinocchio, numba and BLAS
+threads are not fork-safe), ignore SIGINT (the parent handles it and
+terminates them), and exit by themselves if the parent dies (a watchdog thread
+notices the re-parenting), so that a sweep killed with SIGKILL leaves no
+orphans computing. Each worker writes its episode's record itself, atomically;
+the parent only counts and shows progress (tqdm on stderr).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from evtele.experiments.store import EpisodeKey, EpisodeStore, make_record, task_fingerprint
+
+__all__ = ["RunStats", "run_episodes", "default_jobs"]
+
+# Threads inside a worker only compete with the other workers for the cores.
+_SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+@dataclass
+class RunStats:
+    """What one call of :func:`run_episodes` did."""
+
+    total: int
+    skipped: int  # already stored before this call
+    ran: int = 0
+    failed: list[tuple[EpisodeKey, str]] = field(default_factory=list)
+    wall_s: float = 0.0
+    jobs: int = 1
+
+    @property
+    def episodes_per_s(self) -> float:
+        return self.ran / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def default_jobs() -> int:
+    """All cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: object  # evtele.sim.task.Task with the key's thresholds
+    key: EpisodeKey
+    out_dir: str
+    fingerprint: str
+    full: bool
+    episode_fn: Callable | None = None
+
+
+def _run_job(job: _Job) -> tuple[EpisodeKey, str | None, float]:
+    """Run one episode and store it; returns (key, error text or None, wall time)."""
+    t0 = time.perf_counter()
+    try:
+        if job.episode_fn is None:
+            from evtele.sim.episode import run_episode as episode_fn
+        else:
+            episode_fn = job.episode_fn
+        store = EpisodeStore(job.out_dir, job.fingerprint)
+        full_dir = store.full_dir(job.key) if job.full else None
+        res = episode_fn(job.task, job.key.seed, out_dir=full_dir)
+        store.save(make_record(job.key, job.fingerprint, res.arrays, res.summary))
+    except Exception as err:  # reported by the parent; the sweep goes on
+        tb = traceback.format_exc(limit=6)
+        return job.key, f"{type(err).__name__}: {err}\n{tb}", time.perf_counter() - t0
+    return job.key, None, time.perf_counter() - t0
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != parent_pid:
+            os._exit(3)
+
+
+def _worker_init(parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def run_episodes(
+    task,
+    keys: Sequence[EpisodeKey],
+    out_dir: str | Path,
+    *,
+    jobs: int = 0,
+    full_keys: Sequence[EpisodeKey] = (),
+    progress: bool = True,
+    desc: str = "episodes",
+    start_method: str = "spawn",
+    episode_fn: Callable | None = None,
+) -> RunStats:
+    """Make sure every episode in ``keys`` is stored under ``out_dir/episodes/``.
+
+    ``task`` is the base task; each episode runs ``task`` with the key's
+    thresholds and seed. Episodes already stored are skipped; for those in
+    ``full_keys`` the complete log (episode.npz) is kept as well. ``jobs`` = 0
+    uses every core; ``jobs`` = 1 runs in this process. A failing episode is
+    reported in the returned stats (and not stored, so a rerun retries it).
+
+    ``episode_fn(task, seed, out_dir=None) -> EpisodeResult`` replaces
+    :func:`evtele.sim.episode.run_episode` (it must be picklable by reference,
+    i.e. a module-level function, for ``jobs`` > 1).
+    """
+    from tqdm import tqdm
+
+    fp = task_fingerprint(task)
+    store = EpisodeStore(out_dir, fp)
+    # seed-major order: an interrupted sweep has its first seeds at every point,
+    # and the ETA averages over all kinds of episodes from the start
+    keys = sorted(set(keys), key=lambda k: (k.seed, k.delta_est, k.delta_ctrl))
+    full = set(full_keys)
+    store.check_compatible(keys)
+    todo = [k for k in keys if not store.is_done(k, full=k in full)]
+    jobs = default_jobs() if jobs <= 0 else jobs
+    jobs = max(1, min(jobs, len(todo))) if todo else 1
+    stats = RunStats(total=len(keys), skipped=len(keys) - len(todo), jobs=jobs)
+    print(
+        f"evtele: {desc}: {stats.total} episodes, {stats.skipped} already done (skipped), "
+        f"running {len(todo)} on {jobs} process{'es' if jobs > 1 else ''}",
+        file=sys.stderr,
+    )
+    if not todo:
+        return stats
+    work = [
+        _Job(
+            replace(task, delta_est=k.delta_est, delta_ctrl=k.delta_ctrl),
+            k,
+            str(out_dir),
+            fp,
+            k in full,
+            episode_fn,
+        )
+        for k in todo
+    ]
+    bar = tqdm(total=len(work), desc=desc, unit="ep", file=sys.stderr, disable=not progress, smoothing=0.1)
+    t0 = time.perf_counter()
+    try:
+        if jobs == 1:
+            for job in work:
+                _count(stats, _run_job(job), bar)
+        else:
+            _run_pool(work, jobs, stats, bar, start_method)
+    finally:
+        stats.wall_s = time.perf_counter() - t0
+        bar.close()
+    return stats
+
+
+def _count(stats: RunStats, result: tuple[EpisodeKey, str | None, float], bar) -> None:
+    key, err, _ = result
+    if err is None:
+        stats.ran += 1
+    else:
+        stats.failed.append((key, err))
+        bar.write(f"evtele: episode {key.stem} failed: {err.splitlines()[0]}", file=sys.stderr)
+    bar.update(1)
+
+
+def _run_pool(work: list[_Job], jobs: int, stats: RunStats, bar, start_method: str) -> None:
+    ctx = mp.get_context(start_method)
+    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+    os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the workers spawned now
+    try:
+        pool = ctx.Pool(jobs, initializer=_worker_init, initargs=(os.getpid(),))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    try:
+        for result in pool.imap_unordered(_run_job, work, chunksize=1):
+            _count(stats, result, bar)
+        pool.close()
+    except BaseException:
+        pool.terminate()  # an interrupt: stop the workers now, keep what is stored
+        raise
+    finally:
+        pool.join()
