@@ -242,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--duration", type=float, help="override the task duration, s")
     p.add_argument("--seed0", type=int, default=0, help="first seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report")
@@ -249,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce")
     p.add_argument("--jobs", type=int, default=0)
     p.add_argument("--duration", type=float, help="shorter episodes for a quick check, s")
+    p.add_argument("--seed0", type=int, default=0, help="first seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=cmd_reproduce)
     return ap
 
