@@ -138,10 +138,22 @@ def test_mean_se_matches_the_textbook_formula():
 
 def test_aggregate_groups_and_flags_facts():
     rows = [
-        {"delta_est": d, "R_est": r, "P_est": 0.1, "R_ctrl": 0.5, "P_ctrl": 0.0, "final_error": 1.0,
-         "bytes_est": 10, "bytes_ctrl": 5, "max_d_est": m, "max_d_ctrl": 0.0, "fact1_ok": ok, "fact2_ok": True}
+        {
+            "delta_est": d,
+            "R_est": r,
+            "P_est": 0.1,
+            "R_ctrl": 0.5,
+            "P_ctrl": 0.0,
+            "final_error": 1.0,
+            "bytes_est": 10,
+            "bytes_ctrl": 5,
+            "max_d_est": m,
+            "max_d_ctrl": 0.0,
+            "fact1_ok": ok,
+            "fact2_ok": True,
+        }
         for d, r, m, ok in [(1.0, 0.2, 0.5, True), (1.0, 0.4, 0.9, False), (0.0, 1.0, 0.0, True)]
-    ]  # fmt: skip
+    ]
     agg = aggregate(rows, lambda s: s["delta_est"])
     assert list(agg) == [0.0, 1.0]
     a = agg[1.0]
@@ -165,9 +177,16 @@ def test_binned_rate_averages_over_runs_and_bins():
 # ----------------------------------------------------------- sweep arguments
 @pytest.mark.parametrize(
     "text,msg",
-    [("", "comma-separated"), ("1,x", "'x' is not a number"), ("1,-2", ">= 0"), ("nan", "finite"),
-     ("1,1", "appears twice"), ("1,,2", "empty entry"), ("inf", "finite")],
-)  # fmt: skip
+    [
+        ("", "comma-separated"),
+        ("1,x", "'x' is not a number"),
+        ("1,-2", ">= 0"),
+        ("nan", "finite"),
+        ("1,1", "appears twice"),
+        ("1,,2", "empty entry"),
+        ("inf", "finite"),
+    ],
+)
 def test_parse_values_refuses_bad_lists(text, msg):
     with pytest.raises(ConfigError, match=msg):
         parse_values(text, "delta_est")
@@ -180,10 +199,14 @@ def test_parse_values_accepts_the_papers_list():
 
 @pytest.mark.parametrize(
     "extra,msg",
-    [(["--values", "0,a"], "is not a number"), (["--values", "1", "--runs", "0"], "--runs must be >= 1"),
-     (["--values", "1", "--runs", "-3"], "--runs must be >= 1"), (["--values", "1", "--jobs", "-1"], "--jobs"),
-     (["--values", "1", "--seed0", "-1"], "--seed0")],
-)  # fmt: skip
+    [
+        (["--values", "0,a"], "is not a number"),
+        (["--values", "1", "--runs", "0"], "--runs must be >= 1"),
+        (["--values", "1", "--runs", "-3"], "--runs must be >= 1"),
+        (["--values", "1", "--jobs", "-1"], "--jobs"),
+        (["--values", "1", "--seed0", "-1"], "--seed0"),
+    ],
+)
 def test_sweep_cli_errors_are_one_line(tmp_path, capsys, extra, msg):
     argv = ["sweep", "--task", str(PAPER), "--param", "delta_est", "--out", str(tmp_path), *extra]
     assert cli_main(argv) == 2
@@ -194,13 +217,23 @@ def test_sweep_cli_errors_are_one_line(tmp_path, capsys, extra, msg):
 
 # ---------------------------------------------------------------- the sweep
 def test_sweep_writes_records_results_and_aggregates(tmp_path, task):
-    res = run_sweep(task, "delta_est", [0.0, 2.0, 10.0], runs=4, out_dir=tmp_path, jobs=1,
-                    progress=False, episode_fn=fake_episode)  # fmt: skip
+    res = run_sweep(
+        task,
+        "delta_est",
+        [0.0, 2.0, 10.0],
+        runs=4,
+        out_dir=tmp_path,
+        jobs=1,
+        progress=False,
+        episode_fn=fake_episode,
+    )
     assert (res.stats.total, res.stats.skipped, res.stats.ran) == (12, 0, 12)
     assert len(list((tmp_path / "episodes").glob("*.json"))) == 12
     rows = read_csv(tmp_path / "results.csv")
     assert len(rows) == 12
-    assert [(r["delta_est"], r["seed"]) for r in rows] == [(d, s) for d in (0.0, 2.0, 10.0) for s in range(4)]
+    assert [(r["delta_est"], r["seed"]) for r in rows] == [
+        (d, s) for d in (0.0, 2.0, 10.0) for s in range(4)
+    ]
     assert all(r["delta_ctrl"] == task.delta_ctrl for r in rows)
     # every episode reproduces from its seed: the CSV equals a fresh run of that seed
     for r in rows[::5]:
@@ -239,8 +272,16 @@ def test_rerun_skips_stored_episodes_and_fills_gaps(tmp_path, task):
 
 
 def test_records_are_compact_and_refuse_another_task(tmp_path, task):
-    run_sweep(task, "delta_est", [10.0], runs=1, out_dir=tmp_path, jobs=1, progress=False,
-              episode_fn=fake_episode)  # fmt: skip
+    run_sweep(
+        task,
+        "delta_est",
+        [10.0],
+        runs=1,
+        out_dir=tmp_path,
+        jobs=1,
+        progress=False,
+        episode_fn=fake_episode,
+    )
     (rec_path,) = (tmp_path / "episodes").glob("*.json")
     rec = json.loads(rec_path.read_text())
     assert rec_path.stat().st_size < 4000
@@ -249,8 +290,16 @@ def test_records_are_compact_and_refuse_another_task(tmp_path, task):
     assert rec["summary"]["R_est"] == len(rec["est_steps"]) / task.n_steps
     other = task.with_overrides(duration_s=1.0)
     with pytest.raises(ConfigError, match="another task configuration"):
-        run_sweep(other, "delta_est", [10.0], runs=1, out_dir=tmp_path, jobs=1, progress=False,
-                  episode_fn=fake_episode)  # fmt: skip
+        run_sweep(
+            other,
+            "delta_est",
+            [10.0],
+            runs=1,
+            out_dir=tmp_path,
+            jobs=1,
+            progress=False,
+            episode_fn=fake_episode,
+        )
     assert task_fingerprint(task) == task_fingerprint(task.with_overrides(delta_est=3.0))
 
 
@@ -274,7 +323,9 @@ def test_worker_processes_give_the_same_records_as_one_process(tmp_path, task):
     fp = task_fingerprint(task)
     for k in keys:
         ra, rb = EpisodeStore(a, fp).load(k), EpisodeStore(b, fp).load(k)
-        assert ra["est_steps"] == rb["est_steps"] and ra["summary"]["P_est"] == rb["summary"]["P_est"]
+        assert (
+            ra["est_steps"] == rb["est_steps"] and ra["summary"]["P_est"] == rb["summary"]["P_est"]
+        )
 
 
 # ------------------------------------------------------------ reproduction
@@ -294,9 +345,21 @@ def test_short_horizon_variant_moves_the_noise_window(task):
 
 
 def test_reproduce_writes_every_figure_and_the_csv_equals_the_plot(tmp_path, task):
-    res = reproduce(runs=3, out_dir=tmp_path, jobs=1, task=task, progress=False, episode_fn=fake_episode)
-    for name in ("fig5.png", "fig6.png", "fig7.png", "fig8.png", "report.md", "results.csv",
-                 "aggregated.csv", "fig6.csv", "fig7.csv", "fig8.csv"):  # fmt: skip
+    res = reproduce(
+        runs=3, out_dir=tmp_path, jobs=1, task=task, progress=False, episode_fn=fake_episode
+    )
+    for name in (
+        "fig5.png",
+        "fig6.png",
+        "fig7.png",
+        "fig8.png",
+        "report.md",
+        "results.csv",
+        "aggregated.csv",
+        "fig6.csv",
+        "fig7.csv",
+        "fig8.csv",
+    ):
         assert (tmp_path / name).stat().st_size > 100, name
     f7 = read_csv(tmp_path / "fig7.csv")
     assert [r["delta_est"] for r in f7] == list(PAPER_DELTA_EST)
@@ -325,41 +388,67 @@ def test_reproduce_writes_every_figure_and_the_csv_equals_the_plot(tmp_path, tas
     assert len(at2) == 3 and f7[3]["P_est_mean"] == pytest.approx(np.mean(at2), rel=1e-12)
     # the Fig. 6 point is stored once and its first run kept whole for Fig. 5
     assert len(rows) == 3 * (len(PAPER_DELTA_EST) + len(PAPER_DELTA_CTRL) - 1)
-    assert (tmp_path / "episodes" / f"{EpisodeKey(10.0, 1e-6, 0).stem}.full" / "episode.npz").is_file()
+    assert (
+        tmp_path / "episodes" / f"{EpisodeKey(10.0, 1e-6, 0).stem}.full" / "episode.npz"
+    ).is_file()
     report = (tmp_path / "report.md").read_text()
     assert "| Fig. 7, Sec. IV-D: R_est at δ_est = 2 | 0.19 |" in report
     assert "short-horizon" not in report  # the task was given as is
     assert all(c.verdict in ("PASS", "DIFFERS") for c in res.checks)
     assert all(c.ok for c in res.checks if c.statement.startswith("Fact"))
     # a second call reuses every episode
-    again = reproduce(runs=3, out_dir=tmp_path, jobs=1, task=task, progress=False, episode_fn=fake_episode)
+    again = reproduce(
+        runs=3, out_dir=tmp_path, jobs=1, task=task, progress=False, episode_fn=fake_episode
+    )
     assert again.stats.ran == 0 and again.stats.skipped == again.stats.total
 
 
 def _row7(de, R, P, se=0.01, maxd=None):
-    return {"delta_est": de, "R_est_mean": R, "R_est_se": se, "P_est_mean": P, "P_est_se": se,
-            "max_d_est": P if maxd is None else maxd}  # fmt: skip
+    return {
+        "delta_est": de,
+        "R_est_mean": R,
+        "R_est_se": se,
+        "P_est_mean": P,
+        "P_est_se": se,
+        "max_d_est": P if maxd is None else maxd,
+    }
 
 
 def _row8(dc, R, P, maxd=None):
-    return {"delta_ctrl": dc, "R_ctrl_mean": R, "R_ctrl_se": 0.01, "P_ctrl_mean": P, "P_ctrl_se": 0.0,
-            "max_d_ctrl": P if maxd is None else maxd}  # fmt: skip
+    return {
+        "delta_ctrl": dc,
+        "R_ctrl_mean": R,
+        "R_ctrl_se": 0.01,
+        "P_ctrl_mean": P,
+        "P_ctrl_se": 0.0,
+        "max_d_ctrl": P if maxd is None else maxd,
+    }
 
 
 def test_report_verdicts_follow_their_criteria():
     fig7 = [_row7(0.0, 1.0, 0.0), _row7(2.0, 0.21, 0.6), _row7(10.0, 0.05, 3.0, maxd=12.0)]
     fig8 = [_row8(0.0, 1.0, 0.0), _row8(1e-6, 0.4, 2e-7)]
-    win = {"est": {"before": 0.01, "during": 0.2, "after": 0.02},
-           "ctrl": {"before": 0.1, "during": 0.3, "after": 0.5}}  # fmt: skip
-    checks = {c.statement: c for c in paper_checks(fig7, fig8, win, window_labels=("a", "b", "c"),
-                                                     rates_per_s={"est": 5.0, "ctrl": 0.4})}  # fmt: skip
+    win = {
+        "est": {"before": 0.01, "during": 0.2, "after": 0.02},
+        "ctrl": {"before": 0.1, "during": 0.3, "after": 0.5},
+    }
+    checks = {
+        c.statement: c
+        for c in paper_checks(
+            fig7, fig8, win, window_labels=("a", "b", "c"), rates_per_s={"est": 5.0, "ctrl": 0.4}
+        )
+    }
     assert checks["Fig. 7, Sec. IV-D: R_est at δ_est = 2"].ok  # 0.21 vs 0.19: within 25 %
     assert checks["Fig. 7, Sec. IV-D: P_est at δ_est = 2"].ok
     assert not checks["Fact 1 (14): d_est ≤ δ_est at every step of every run"].ok  # 12 > 10
     assert checks["Fact 1, Fig. 7: P_est ≤ δ_est at every δ_est"].ok
     fig7[1] = _row7(2.0, 0.5, 0.6)
-    c2 = {c.statement: c for c in paper_checks(fig7, fig8, win, window_labels=("a", "b", "c"),
-                                                 rates_per_s={"est": 5.0, "ctrl": 0.4})}  # fmt: skip
+    c2 = {
+        c.statement: c
+        for c in paper_checks(
+            fig7, fig8, win, window_labels=("a", "b", "c"), rates_per_s={"est": 5.0, "ctrl": 0.4}
+        )
+    }
     assert c2["Fig. 7, Sec. IV-D: R_est at δ_est = 2"].verdict == "DIFFERS"
 
 
@@ -380,7 +469,14 @@ def test_importing_experiments_loads_no_matplotlib():
 
 def test_figures_are_modest_pngs(tmp_path):
     d = np.array([0.0, 1.0, 10.0])
-    drawn = figures.plot_fig7(d, [1.0, 0.3, 0.05], [0.0, 0.4, 3.0], [0.0, 0.01, 0.2], tmp_path / "f.png",
-                              runs=5, delta_ctrl=1e-6)  # fmt: skip
+    drawn = figures.plot_fig7(
+        d,
+        [1.0, 0.3, 0.05],
+        [0.0, 0.4, 3.0],
+        [0.0, 0.01, 0.2],
+        tmp_path / "f.png",
+        runs=5,
+        delta_ctrl=1e-6,
+    )
     np.testing.assert_array_equal(drawn["bound"], d)
     assert Path(tmp_path / "f.png").stat().st_size < 300_000

@@ -32,7 +32,10 @@ def _timed(task, keys, jobs: int, start_method: str = "spawn") -> tuple[float, d
             raise SystemExit(f"bench_sweep: {len(st.failed)} episodes failed: {st.failed[0][1]}")
         store = EpisodeStore(d, task_fingerprint(task))
         recs = {k: store.load(k) for k in keys}
-    return wall, {k: (r["est_steps"], r["summary"]["P_est"], r["summary"]["final_error"]) for k, r in recs.items()}
+    return wall, {
+        k: (r["est_steps"], r["summary"]["P_est"], r["summary"]["final_error"])
+        for k, r in recs.items()
+    }
 
 
 def main() -> None:
@@ -47,10 +50,15 @@ def main() -> None:
     keys = [EpisodeKey(10.0, 1e-6, s) for s in range(args.episodes)]
     n = default_jobs()
     # warm-up: imports and the numba cache, so that 1 core is not charged for them
-    run_episodes(task.with_overrides(duration_s=1.0), keys[:1], tempfile.mkdtemp(), jobs=1, progress=False)
+    run_episodes(
+        task.with_overrides(duration_s=1.0), keys[:1], tempfile.mkdtemp(), jobs=1, progress=False
+    )
 
     wall1, rec1 = _timed(task, keys, 1)
-    print(f"1 process : {args.episodes} episodes in {wall1:.1f} s = {args.episodes / wall1:.3f} episodes/s")
+    print(
+        f"1 process : {args.episodes} episodes in {wall1:.1f} s = "
+        f"{args.episodes / wall1:.3f} episodes/s"
+    )
     out = {
         "episodes": args.episodes,
         "steps_per_episode": task.n_steps,
@@ -64,7 +72,8 @@ def main() -> None:
         same = recn == rec1
         print(
             f"{n} processes ({sm}): {args.episodes} episodes in {walln:.1f} s = "
-            f"{args.episodes / walln:.3f} episodes/s, speed-up {wall1 / walln:.2f}x, same records: {same}"
+            f"{args.episodes / walln:.3f} episodes/s, speed-up {wall1 / walln:.2f}x, "
+            f"same records: {same}"
         )
         out[f"wall_{n}_cores_{sm}_s"] = walln
         out[f"episodes_per_s_{n}_cores_{sm}"] = args.episodes / walln
@@ -74,7 +83,10 @@ def main() -> None:
     out["episodes_per_s_all_cores"] = out[first]
     if task.duration_s == paper_task().duration_s:  # the 50-run reproduction is 700 such episodes
         out["full_reproduction_estimate_min"] = 700 / out["episodes_per_s_all_cores"] / 60
-        print(f"estimated full reproduction (700 episodes): {out['full_reproduction_estimate_min']:.1f} min")
+        print(
+            "estimated full reproduction (700 episodes): "
+            f"{out['full_reproduction_estimate_min']:.1f} min"
+        )
     print(json.dumps(out))
 
 

@@ -69,7 +69,11 @@ def plot_fig6(
     for ax in (a1, a2):
         _shade(ax, noise_windows)
     (l_est,) = a1.plot(
-        np.asarray(t_est_s, float), np.asarray(rate_est, float), color=_BLACK, lw=1.0, drawstyle="steps-mid"
+        np.asarray(t_est_s, float),
+        np.asarray(rate_est, float),
+        color=_BLACK,
+        lw=1.0,
+        drawstyle="steps-mid",
     )
     a1.set_ylabel(r"$\gamma^{est}$" + f"\n(mean, {bin_s:g} s bins)")
     a1.set_ylim(bottom=0)
@@ -111,13 +115,26 @@ def plot_tradeoff(
     delta, R, P = (np.asarray(a, float) for a in (delta, R, P))
     P_se = np.nan_to_num(np.asarray(P_se, float))
     fig, ax = plt.subplots(figsize=(6.0, 4.2))
-    (l_bound,) = ax.plot(R, delta, "s--", color=_RED, ms=4, lw=0.8, label=rf"bound $\delta^{{{which}}}$")
+    (l_bound,) = ax.plot(
+        R, delta, "s--", color=_RED, ms=4, lw=0.8, label=rf"bound $\delta^{{{which}}}$"
+    )
     ax.errorbar(R, P, yerr=P_se, fmt="none", ecolor=_BLACK, elinewidth=0.8, capsize=2)
-    (l_meas,) = ax.plot(R, P, "o-", color=_BLACK, ms=4, lw=1.0, label=rf"$\mathcal{{P}}^{{{which}}}$ (mean $\pm$ s.e.)")
+    (l_meas,) = ax.plot(
+        R,
+        P,
+        "o-",
+        color=_BLACK,
+        ms=4,
+        lw=1.0,
+        label=rf"$\mathcal{{P}}^{{{which}}}$ (mean $\pm$ s.e.)",
+    )
     for d, r, p in zip(delta, R, P, strict=True):
         ax.annotate(f"{d:g}", (r, p), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.set_xlabel(rf"$\mathcal{{R}}^{{{which}}}$ (average communication rate)")
-    ax.set_ylabel(rf"$\mathcal{{P}}^{{{which}}}$ (average " + ("estimation error)" if which == "est" else "control cost difference)"))
+    ax.set_ylabel(
+        rf"$\mathcal{{P}}^{{{which}}}$ (average "
+        + ("estimation error)" if which == "est" else "control cost difference)")
+    )
     ax.set_xlim(-0.02, 1.05)
     ax.set_ylim(bottom=0)
     ax.set_title(title, fontsize=10)
@@ -135,20 +152,26 @@ def plot_tradeoff(
     }
 
 
-def plot_fig7(delta_est, R_est, P_est, P_est_se, png, *, runs: int, delta_ctrl: float) -> dict[str, np.ndarray]:
+def plot_fig7(
+    delta_est, R_est, P_est, P_est_se, png, *, runs: int, delta_ctrl: float
+) -> dict[str, np.ndarray]:
     """Fig. 7: P_est versus R_est for fixed delta_ctrl, bound delta_est in red."""
-    return plot_tradeoff(
-        delta_est, R_est, P_est, P_est_se, png, which="est",
-        title=rf"Fig. 7: $\delta^{{ctrl}}$ = {delta_ctrl:g}, varying $\delta^{{est}}$ ({runs} runs per point)",
-    )  # fmt: skip
+    title = (
+        rf"Fig. 7: $\delta^{{ctrl}}$ = {delta_ctrl:g}, varying $\delta^{{est}}$ "
+        f"({runs} runs per point)"
+    )
+    return plot_tradeoff(delta_est, R_est, P_est, P_est_se, png, which="est", title=title)
 
 
-def plot_fig8(delta_ctrl, R_ctrl, P_ctrl, P_ctrl_se, png, *, runs: int, delta_est: float) -> dict[str, np.ndarray]:
+def plot_fig8(
+    delta_ctrl, R_ctrl, P_ctrl, P_ctrl_se, png, *, runs: int, delta_est: float
+) -> dict[str, np.ndarray]:
     """Fig. 8: P_ctrl versus R_ctrl for fixed delta_est, bound delta_ctrl in red."""
-    return plot_tradeoff(
-        delta_ctrl, R_ctrl, P_ctrl, P_ctrl_se, png, which="ctrl",
-        title=rf"Fig. 8: $\delta^{{est}}$ = {delta_est:g}, varying $\delta^{{ctrl}}$ ({runs} runs per point)",
-    )  # fmt: skip
+    title = (
+        rf"Fig. 8: $\delta^{{est}}$ = {delta_est:g}, varying $\delta^{{ctrl}}$ "
+        f"({runs} runs per point)"
+    )
+    return plot_tradeoff(delta_ctrl, R_ctrl, P_ctrl, P_ctrl_se, png, which="ctrl", title=title)
 
 
 def plot_fig5(episode_dir: str | Path, png: str | Path) -> Path:
@@ -162,7 +185,8 @@ def plot_fig5(episode_dir: str | Path, png: str | Path) -> Path:
 
 
 def plot_fig5_fallback(episode_dir: str | Path, png: str | Path) -> Path:
-    """Fig. 5: angles, torques, d_est with delta_est, gamma_est, d_ctrl with delta_ctrl, gamma_ctrl."""
+    """Fig. 5, six panels: angles; torques; d_est and delta_est; gamma_est; d_ctrl and
+    delta_ctrl at the decision steps; gamma_ctrl."""
     import json
 
     plt = _pyplot()
@@ -195,7 +219,9 @@ def plot_fig5_fallback(episode_dir: str | Path, png: str | Path) -> Path:
     ax[4].set_yscale("log")
     ax[4].set_ylabel(r"$d^{ctrl}$")
     ax[5].vlines(tc[a["gamma_ctrl"] == 1], 0, 1, color=_BLACK, lw=1.0)
-    ax[5].plot(tc[a["gamma_ctrl"] == 1], np.ones(int(a["gamma_ctrl"].sum())), "o", color=_BLACK, ms=3)
+    ax[5].plot(
+        tc[a["gamma_ctrl"] == 1], np.ones(int(a["gamma_ctrl"].sum())), "o", color=_BLACK, ms=3
+    )
     ax[5].set_ylabel(r"$\gamma^{ctrl}$")
     ax[5].set_ylim(0, 1.1)
     ax[5].set_xlabel("time t [s]")

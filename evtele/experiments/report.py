@@ -64,87 +64,115 @@ def paper_checks(
     maps ``"est"``/``"ctrl"`` to the mean trigger rate in the windows
     ``window_labels`` = (before, during, after the high-noise window)."""
     checks: list[Check] = []
+
+    def add(statement: str, paper: str, measured: str, ok: bool, criterion: str) -> None:
+        checks.append(Check(statement, paper, measured, bool(ok), criterion))
+
+    near = "within 25 % or 3 s.e."
     r2 = _row(fig7, "delta_est", 2.0)
     if r2 is not None:
-        checks.append(Check(
-            "Fig. 7, Sec. IV-D: R_est at δ_est = 2", "0.19",
-            _pm(r2["R_est_mean"], r2["R_est_se"]), _close(r2["R_est_mean"], r2["R_est_se"], 0.19),
-            "within 25 % or 3 s.e.",
-        ))  # fmt: skip
-        checks.append(Check(
-            "Fig. 7, Sec. IV-D: P_est at δ_est = 2", "0.65",
-            _pm(r2["P_est_mean"], r2["P_est_se"]), _close(r2["P_est_mean"], r2["P_est_se"], 0.65),
-            "within 25 % or 3 s.e.",
-        ))  # fmt: skip
+        R, Rse, P, Pse = r2["R_est_mean"], r2["R_est_se"], r2["P_est_mean"], r2["P_est_se"]
+        add(
+            "Fig. 7, Sec. IV-D: R_est at δ_est = 2", "0.19", _pm(R, Rse), _close(R, Rse, 0.19), near
+        )
+        add(
+            "Fig. 7, Sec. IV-D: P_est at δ_est = 2", "0.65", _pm(P, Pse), _close(P, Pse, 0.65), near
+        )
     r0 = _row(fig7, "delta_est", 0.0)
     if r0 is not None:
-        checks.append(Check(
-            "Sec. IV-D: δ_est = 0 is full communication and optimal estimation", "R_est = 1, P_est = 0",
-            f"R_est = {r0['R_est_mean']:.4g}, P_est = {r0['P_est_mean']:.3g}",
-            r0["R_est_mean"] == 1.0 and r0["P_est_mean"] == 0.0, "exactly",
-        ))  # fmt: skip
-    worst = max(fig7, key=lambda r: r["P_est_mean"] / r["delta_est"] if r["delta_est"] > 0 else -1)
-    checks.append(Check(
-        "Fact 1, Fig. 7: P_est ≤ δ_est at every δ_est", "P_est ≤ δ_est",
-        f"largest P_est/δ_est = {worst['P_est_mean'] / worst['delta_est']:.3f} (δ_est = {worst['delta_est']:g})"
-        if worst["delta_est"] > 0 else "only δ_est = 0",
-        all(r["P_est_mean"] <= r["delta_est"] for r in fig7), "every point",
-    ))  # fmt: skip
-    checks.append(Check(
-        "Fact 1 (14): d_est ≤ δ_est at every step of every run", "guaranteed",
-        "max d_est/δ_est = " + _ratio(fig7, "max_d_est", "delta_est"),
-        all(r["max_d_est"] <= r["delta_est"] for r in fig7), "every step",
-    ))  # fmt: skip
+        R, P = r0["R_est_mean"], r0["P_est_mean"]
+        add(
+            "Sec. IV-D: δ_est = 0 is full communication and optimal estimation",
+            "R_est = 1, P_est = 0",
+            f"R_est = {R:.4g}, P_est = {P:.3g}",
+            R == 1.0 and P == 0.0,
+            "exactly",
+        )
+    add(
+        "Fact 1, Fig. 7: P_est ≤ δ_est at every δ_est",
+        "P_est ≤ δ_est",
+        "largest P_est/δ_est = " + _ratio(fig7, "P_est_mean", "delta_est"),
+        all(r["P_est_mean"] <= r["delta_est"] for r in fig7),
+        "every point",
+    )
+    add(
+        "Fact 1 (14): d_est ≤ δ_est at every step of every run",
+        "guaranteed",
+        "largest d_est/δ_est = " + _ratio(fig7, "max_d_est", "delta_est"),
+        all(r["max_d_est"] <= r["delta_est"] for r in fig7),
+        "every step",
+    )
     Rs = [r["R_est_mean"] for r in sorted(fig7, key=lambda r: r["delta_est"])]
-    checks.append(Check(
-        "Fig. 7: communication falls as δ_est grows", "R_est decreasing",
+    add(
+        "Fig. 7: communication falls as δ_est grows",
+        "R_est decreasing",
         "R_est = " + ", ".join(f"{v:.3f}" for v in Rs),
-        all(b <= a for a, b in zip(Rs, Rs[1:], strict=False)), "non-increasing in δ_est",
-    ))  # fmt: skip
-    worst8 = max(fig8, key=lambda r: r["P_ctrl_mean"] / r["delta_ctrl"] if r["delta_ctrl"] > 0 else -1)
-    checks.append(Check(
-        "Fact 2, Fig. 8: P_ctrl ≤ δ_ctrl at every δ_ctrl", "P_ctrl ≤ δ_ctrl",
-        f"largest P_ctrl/δ_ctrl = {worst8['P_ctrl_mean'] / worst8['delta_ctrl']:.3f} (δ_ctrl = {worst8['delta_ctrl']:g})"
-        if worst8["delta_ctrl"] > 0 else "only δ_ctrl = 0",
-        all(r["P_ctrl_mean"] <= r["delta_ctrl"] for r in fig8), "every point",
-    ))  # fmt: skip
-    checks.append(Check(
-        "Fact 2 (18): d_ctrl ≤ δ_ctrl at every decision of every run", "guaranteed",
-        "max d_ctrl/δ_ctrl = " + _ratio(fig8, "max_d_ctrl", "delta_ctrl"),
-        all(r["max_d_ctrl"] <= r["delta_ctrl"] for r in fig8), "every decision",
-    ))  # fmt: skip
+        _non_increasing(Rs),
+        "non-increasing in δ_est",
+    )
+    add(
+        "Fact 2, Fig. 8: P_ctrl ≤ δ_ctrl at every δ_ctrl",
+        "P_ctrl ≤ δ_ctrl",
+        "largest P_ctrl/δ_ctrl = " + _ratio(fig8, "P_ctrl_mean", "delta_ctrl"),
+        all(r["P_ctrl_mean"] <= r["delta_ctrl"] for r in fig8),
+        "every point",
+    )
+    add(
+        "Fact 2 (18): d_ctrl ≤ δ_ctrl at every decision of every run",
+        "guaranteed",
+        "largest d_ctrl/δ_ctrl = " + _ratio(fig8, "max_d_ctrl", "delta_ctrl"),
+        all(r["max_d_ctrl"] <= r["delta_ctrl"] for r in fig8),
+        "every decision",
+    )
     Rc = [r["R_ctrl_mean"] for r in sorted(fig8, key=lambda r: r["delta_ctrl"])]
-    checks.append(Check(
-        "Fig. 8: policy communication falls as δ_ctrl grows", "R_ctrl decreasing",
+    add(
+        "Fig. 8: policy communication falls as δ_ctrl grows",
+        "R_ctrl decreasing",
         "R_ctrl = " + ", ".join(f"{v:.3f}" for v in Rc),
-        all(b <= a for a, b in zip(Rc, Rc[1:], strict=False)), "non-increasing in δ_ctrl",
-    ))  # fmt: skip
+        _non_increasing(Rc),
+        "non-increasing in δ_ctrl",
+    )
     b, d, a = window_labels
     e, c = fig6_windows["est"], fig6_windows["ctrl"]
-    checks.append(Check(
-        f"Fig. 6: few estimates in {b}, more in {d} (high noise)", "rate up in the noisy window",
+    add(
+        f"Fig. 6: few estimates in {b}, more in {d} (high noise)",
+        "rate up in the noisy window",
         f"γ_est per step: {e['before']:.3f} ({b}), {e['during']:.3f} ({d}), {e['after']:.3f} ({a})",
-        e["during"] > 2.0 * e["before"], "during > 2 × before",
-    ))  # fmt: skip
-    checks.append(Check(
-        "Fig. 6: control updates toward the end of the horizon", "γ_ctrl ramps up late",
-        f"γ_ctrl per decision: {c['before']:.3f} ({b}, after the first), {c['during']:.3f} ({d}), {c['after']:.3f} ({a})",
-        c["after"] > c["before"], "after > before",
-    ))  # fmt: skip
-    checks.append(Check(
-        "Sec. V: policies are sent far less often than estimates", "asymmetric",
+        e["during"] > 2.0 * e["before"],
+        "during > 2 × before",
+    )
+    add(
+        "Fig. 6: control updates toward the end of the horizon",
+        "γ_ctrl ramps up late",
+        f"γ_ctrl per decision: {c['before']:.3f} ({b}, after the first), "
+        f"{c['during']:.3f} ({d}), {c['after']:.3f} ({a})",
+        c["after"] > c["before"],
+        "after > before",
+    )
+    add(
+        "Sec. V: policies are sent far less often than estimates",
+        "asymmetric",
         f"{rates_per_s['est']:.2f} estimates/s vs {rates_per_s['ctrl']:.2f} policies/s",
-        rates_per_s["ctrl"] < rates_per_s["est"], "policies/s < estimates/s",
-    ))  # fmt: skip
+        rates_per_s["ctrl"] < rates_per_s["est"],
+        "policies/s < estimates/s",
+    )
     return checks
 
 
+def _non_increasing(v: Sequence[float]) -> bool:
+    return all(b <= a for a, b in zip(v, v[1:], strict=False))
+
+
 def _ratio(rows, num: str, den: str) -> str:
-    vals = [r[num] / r[den] for r in rows if r[den] > 0]
+    """Largest ``num/den`` over the rows with ``den`` > 0 (and at which ``den``)."""
+    pos = [r for r in rows if r[den] > 0]
+    s = "n/a"
+    if pos:
+        w = max(pos, key=lambda r: r[num] / r[den])
+        s = f"{w[num] / w[den]:.3f} (at δ = {w[den]:g})"
     zero = [r[num] for r in rows if r[den] == 0]
-    s = f"{max(vals):.3f}" if vals else "n/a"
     if zero:
-        s += f" (at δ = 0: max {max(zero):.3g})"
+        s += f"; at δ = 0: {max(zero):.3g}"
     return s
 
 
@@ -161,23 +189,36 @@ def render_report(
     out += list(header) + [""]
     n_pass = sum(c.ok for c in checks)
     out += [f"## Against the paper ({n_pass} of {len(checks)} PASS)", ""]
-    out += ["| paper's statement | paper | measured | criterion | verdict |", "|---|---|---|---|---|"]
+    out += [
+        "| paper's statement | paper | measured | criterion | verdict |",
+        "|---|---|---|---|---|",
+    ]
     for c in checks:
-        out.append(f"| {c.statement} | {c.paper} | {c.measured} | {c.criterion} | **{c.verdict}** |")
+        out.append(
+            f"| {c.statement} | {c.paper} | {c.measured} | {c.criterion} | **{c.verdict}** |"
+        )
     out += ["", "## Fig. 7 points (δ_ctrl fixed)", ""]
-    out += ["| δ_est | R_est | P_est | max d_est | bytes est | final error |", "|---|---|---|---|---|---|"]
-    for r in fig7:
-        out.append(
-            f"| {r['delta_est']:g} | {_pm(r['R_est_mean'], r['R_est_se'])} | {_pm(r['P_est_mean'], r['P_est_se'], '.4g')} "
-            f"| {r['max_d_est']:.4g} | {r['bytes_est_mean']:.0f} | {_pm(r['final_error_mean'], r['final_error_se'], '.3g')} |"
-        )
+    out += _points(fig7, "est")
     out += ["", "## Fig. 8 points (δ_est fixed)", ""]
-    out += ["| δ_ctrl | R_ctrl | P_ctrl | max d_ctrl | bytes ctrl | final error |", "|---|---|---|---|---|---|"]
-    for r in fig8:
-        out.append(
-            f"| {r['delta_ctrl']:g} | {_pm(r['R_ctrl_mean'], r['R_ctrl_se'])} | {_pm(r['P_ctrl_mean'], r['P_ctrl_se'], '.3g')} "
-            f"| {r['max_d_ctrl']:.3g} | {r['bytes_ctrl_mean']:.0f} | {_pm(r['final_error_mean'], r['final_error_se'], '.3g')} |"
-        )
+    out += _points(fig8, "ctrl")
     if notes:
         out += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     return "\n".join(out) + "\n"
+
+
+def _points(rows: Sequence[Mapping[str, Any]], w: str) -> list[str]:
+    out = [
+        f"| δ_{w} | R_{w} | P_{w} | max d_{w} | bytes {w} | final error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [
+            f"{r[f'delta_{w}']:g}",
+            _pm(r[f"R_{w}_mean"], r[f"R_{w}_se"]),
+            _pm(r[f"P_{w}_mean"], r[f"P_{w}_se"], ".4g"),
+            f"{r[f'max_d_{w}']:.4g}",
+            f"{r[f'bytes_{w}_mean']:.0f}",
+            _pm(r["final_error_mean"], r["final_error_se"], ".3g"),
+        ]
+        out.append("| " + " | ".join(cells) + " |")
+    return out

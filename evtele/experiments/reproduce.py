@@ -133,7 +133,8 @@ def _noise_window(task) -> tuple[float, float]:
 
 
 def fig6_data(task, records: Sequence[dict], bin_s: float = FIG6_BIN_S) -> dict[str, np.ndarray]:
-    """gamma_est averaged over runs and bins (centres), gamma_ctrl averaged over runs per decision."""
+    """gamma_est averaged over runs and time bins (at the bin centres), and gamma_ctrl
+    averaged over runs at each decision step."""
     K, ts = records[0]["n_steps"], records[0]["ts_s"]
     g_est = gamma_matrix([r["est_steps"] for r in records], K)
     t0, t1, rate = binned_rate(g_est, ts, bin_s)
@@ -151,7 +152,9 @@ def fig6_data(task, records: Sequence[dict], bin_s: float = FIG6_BIN_S) -> dict[
     }
 
 
-def fig6_windows(task, d: dict[str, np.ndarray]) -> tuple[dict[str, dict[str, float]], tuple[str, str, str]]:
+def fig6_windows(
+    task, d: dict[str, np.ndarray]
+) -> tuple[dict[str, dict[str, float]], tuple[str, str, str]]:
     """Mean trigger rates before, during and after the high-noise window (control: after k = 0)."""
     a, b = _noise_window(task)
     T = task.duration_s
@@ -173,11 +176,23 @@ def fig6_windows(task, d: dict[str, np.ndarray]) -> tuple[dict[str, dict[str, fl
 
 def _fig6_rows(d: dict[str, np.ndarray], runs: int) -> list[dict[str, Any]]:
     rows = [
-        {"series": "gamma_est", "t_s": float(t), "bin_s": float(w), "mean": float(v), "n_runs": runs}
+        {
+            "series": "gamma_est",
+            "t_s": float(t),
+            "bin_s": float(w),
+            "mean": float(v),
+            "n_runs": runs,
+        }
         for t, w, v in zip(d["t_est_s"], d["bin_est_s"], d["rate_est"], strict=True)
     ]
     rows += [
-        {"series": "gamma_ctrl", "t_s": float(t), "bin_s": float(d["replan_s"]), "mean": float(v), "n_runs": runs}
+        {
+            "series": "gamma_ctrl",
+            "t_s": float(t),
+            "bin_s": float(d["replan_s"]),
+            "mean": float(v),
+            "n_runs": runs,
+        }
         for t, v in zip(d["t_ctrl_s"], d["rate_ctrl"], strict=True)
     ]
     return rows
@@ -231,15 +246,20 @@ def reproduce(
         from evtele.errors import EvteleError
 
         raise EvteleError(
-            f"{len(stats.failed)} episode(s) failed, e.g. {key.stem}: {err.splitlines()[0]}; rerun to retry them"
+            f"{len(stats.failed)} episode(s) failed, e.g. {key.stem}: "
+            f"{err.splitlines()[0]}; rerun to retry them"
         )
     store = EpisodeStore(out, task_fingerprint(base))
     records = {k: store.load(k) for k in plan.all_keys()}
     summaries = {k: summary_of(r) for k, r in records.items()}
     files: dict[str, Path] = {}
     all_sorted = [summaries[k] for k in sorted(summaries)]
-    files["results"] = write_csv(out / "results.csv", [result_row(s) for s in all_sorted], RESULT_COLUMNS)
-    files["aggregated"] = write_csv(out / "aggregated.csv", aggregated_rows(all_sorted), aggregated_columns())
+    files["results"] = write_csv(
+        out / "results.csv", [result_row(s) for s in all_sorted], RESULT_COLUMNS
+    )
+    files["aggregated"] = write_csv(
+        out / "aggregated.csv", aggregated_rows(all_sorted), aggregated_columns()
+    )
 
     fig7_rows = aggregated_rows([summaries[k] for k in plan.fig7_keys])
     fig8_rows = aggregated_rows([summaries[k] for k in plan.fig8_keys])
@@ -249,19 +269,19 @@ def reproduce(
     files["fig6.csv"] = write_csv(out / "fig6.csv", _fig6_rows(d6, runs), FIG6_COLUMNS)
 
     plotted: dict[str, dict[str, np.ndarray]] = {}
+    c7 = [_col(fig7_rows, c) for c in ("delta_est", "R_est_mean", "P_est_mean", "P_est_se")]
     plotted["fig7"] = figures.plot_fig7(
-        _col(fig7_rows, "delta_est"), _col(fig7_rows, "R_est_mean"), _col(fig7_rows, "P_est_mean"),
-        _col(fig7_rows, "P_est_se"), out / "fig7.png", runs=runs, delta_ctrl=FIG7_DELTA_CTRL,
-    )  # fmt: skip
-    plotted["fig8"] = figures.plot_fig8(
-        _col(fig8_rows, "delta_ctrl"), _col(fig8_rows, "R_ctrl_mean"), _col(fig8_rows, "P_ctrl_mean"),
-        _col(fig8_rows, "P_ctrl_se"), out / "fig8.png", runs=runs, delta_est=FIG8_DELTA_EST,
-    )  # fmt: skip
+        *c7, out / "fig7.png", runs=runs, delta_ctrl=FIG7_DELTA_CTRL
+    )
+    c8 = [_col(fig8_rows, c) for c in ("delta_ctrl", "R_ctrl_mean", "P_ctrl_mean", "P_ctrl_se")]
+    plotted["fig8"] = figures.plot_fig8(*c8, out / "fig8.png", runs=runs, delta_est=FIG8_DELTA_EST)
     plotted["fig6"] = figures.plot_fig6(
         d6["t_est_s"], d6["rate_est"], d6["t_ctrl_s"], d6["rate_ctrl"], out / "fig6.png",
         runs=runs, bin_s=FIG6_BIN_S, noise_windows=[_noise_window(base)],
     )  # fmt: skip
-    files["fig6.png"], files["fig7.png"], files["fig8.png"] = (out / f"fig{i}.png" for i in (6, 7, 8))
+    files["fig6.png"], files["fig7.png"], files["fig8.png"] = (
+        out / f"fig{i}.png" for i in (6, 7, 8)
+    )
     files["fig5.png"] = figures.plot_fig5(store.full_dir(plan.example_key), out / "fig5.png")
 
     windows, labels = fig6_windows(base, d6)
@@ -275,7 +295,9 @@ def reproduce(
     checks = paper_checks(fig7_rows, fig8_rows, windows, window_labels=labels, rates_per_s=rates)
     wall = time.perf_counter() - t_start
     header = _header(base, plan, stats, wall, variant, ex)
-    text = render_report(checks, header=header, fig7=fig7_rows, fig8=fig8_rows, notes=_notes(variant))
+    text = render_report(
+        checks, header=header, fig7=fig7_rows, fig8=fig8_rows, notes=_notes(variant)
+    )
     from evtele.sim.episode import atomic_write_bytes
 
     atomic_write_bytes(out / "report.md", text.encode())
@@ -283,47 +305,58 @@ def reproduce(
     return ReproduceResult(out, stats, files, checks, plotted)
 
 
-def _header(task, plan: ReproducePlan, stats: RunStats, wall_s: float, variant: bool, ex: dict) -> list[str]:
-    cfg = (
-        f"**short-horizon variant** (not the paper's configuration): {task.duration_s:g} s, "
-        f"noise window {_noise_window(task)[0]:g}–{_noise_window(task)[1]:g} s, replanning every "
-        f"{task.replan_period_s:g} s"
+def _header(
+    task, plan: ReproducePlan, stats: RunStats, wall_s: float, variant: bool, ex: dict
+) -> list[str]:
+    a, b = _noise_window(task)
+    what = (
+        "**short-horizon variant** (not the paper's configuration)"
         if variant
-        else f"the paper's configuration: {task.duration_s:g} s, 50× process noise in "
-        f"{_noise_window(task)[0]:g}–{_noise_window(task)[1]:g} s, replanning every {task.replan_period_s:g} s"
+        else ("the paper's configuration")
+    )
+    cfg = (
+        f"{what}: {task.duration_s:g} s, 50× process noise in {a:g}–{b:g} s, "
+        f"replanning every {task.replan_period_s:g} s"
     )
     v = ex.get("versions", {})
-    vers = ", ".join(f"{k} {v[k]}" for k in ("python", "evtele", "pin", "numpy", "proxsuite") if k in v)
+    names = ("python", "evtele", "pin", "numpy", "proxsuite", "numba")
+    vers = ", ".join(f"{k} {v[k]}" for k in names if k in v)
+    seeds = f"{plan.seed0}..{plan.seed0 + plan.runs - 1}"
     return [
-        f"Task `{task.name}` ({cfg}); {plan.runs} runs per point, seeds "
-        f"{plan.seed0}..{plan.seed0 + plan.runs - 1}; task fingerprint `{task_fingerprint(task)}`.",
+        f"Task `{task.name}` ({cfg}); {plan.runs} runs per point, seeds {seeds}; "
+        f"task fingerprint `{task_fingerprint(task)}`.",
         "",
-        f"{stats.total} episodes ({stats.skipped} reused from an earlier run, {stats.ran} run now on "
-        f"{stats.jobs} process(es), {stats.episodes_per_s:.2f} episodes/s); this invocation took {wall_s:.0f} s.",
+        f"{stats.total} episodes ({stats.skipped} reused from an earlier run, {stats.ran} run "
+        f"now on {stats.jobs} process(es), {stats.episodes_per_s:.2f} episodes/s); "
+        f"this invocation took {wall_s:.0f} s.",
         "",
         f"Versions: {vers}." if vers else "",
         "",
-        "Figures: `fig5.png` (example run, seed "
-        f"{plan.example_key.seed}), `fig6.png`, `fig7.png`, `fig8.png`; plotted numbers in `fig6.csv`, "
-        "`fig7.csv`, `fig8.csv`; every episode in `results.csv`.",
+        f"Figures: `fig5.png` (example run, seed {plan.example_key.seed}), `fig6.png`, "
+        "`fig7.png`, `fig8.png`; plotted numbers in `fig6.csv`, `fig7.csv`, `fig8.csv`; "
+        "every episode in `results.csv`.",
     ]
+
+
+_NOTES = (
+    "R and P are the paper's Sec. IV-D metrics: R = messages / opportunities, P = mean over "
+    "runs of the time-average of d_est (per step) or d_ctrl (per decision); ± is one standard "
+    "error over the runs.",
+    "The paper states neither the arm's centres of mass nor the axes of I1, I2, nor any "
+    "friction; the model assumes the centre of mass at mid-link, I1, I2 about it, and no "
+    "friction (README, robot model). Trigger rates depend on these through the dynamics the "
+    "predictor propagates, so the paper's two numbers are compared with a tolerance.",
+    "The first control decision always sends (the robot has no policy yet); the Fig. 6 "
+    "control pattern is measured on the later decisions.",
+)
+_VARIANT_NOTE = (
+    "This is the short-horizon variant (--duration): its numbers are not comparable with the "
+    "paper's; only the machinery and the bounds are checked."
+)
 
 
 def _notes(variant: bool) -> list[str]:
-    notes = [
-        "R and P are the paper's Sec. IV-D metrics: R = messages / opportunities, P = mean over runs of the "
-        "time-average of d_est (per step) or d_ctrl (per decision); ± is one standard error over the runs.",
-        "The paper states neither the arm's centres of mass nor the axes of I1, I2, nor any friction; the "
-        "model assumes the centre of mass at mid-link, I1, I2 about it, and no friction (README, robot model). "
-        "Trigger rates depend on these through the dynamics the predictor propagates, so the paper's two "
-        "numbers are compared with a tolerance rather than exactly.",
-        "The first control decision always sends (the robot has no policy yet); the Fig. 6 control pattern "
-        "is measured on the later decisions.",
-    ]
-    if variant:
-        notes.insert(0, "This is the short-horizon variant (--duration): its numbers are not comparable with the "
-                     "paper's, only the machinery and the bounds are checked.")  # fmt: skip
-    return notes
+    return ([_VARIANT_NOTE] if variant else []) + list(_NOTES)
 
 
 def reproduce_main(args) -> int:
@@ -336,7 +369,9 @@ def reproduce_main(args) -> int:
         seed0=getattr(args, "seed0", 0),
         progress=not getattr(args, "no_progress", False),
     )
-    print(f"reproduce: {res.stats.total} episodes ({res.stats.skipped} reused, {res.stats.ran} run)")
+    print(
+        f"reproduce: {res.stats.total} episodes ({res.stats.skipped} reused, {res.stats.ran} run)"
+    )
     w = max(len(c.statement) for c in res.checks)
     for c in res.checks:
         print(f"  {c.verdict:<8} {c.statement:<{w}}  {c.measured}")
@@ -345,4 +380,3 @@ def reproduce_main(args) -> int:
     if not facts_ok:
         print("evtele: a bound of Fact 1 or Fact 2 failed; see the report", file=sys.stderr)
     return 0 if facts_ok else 1
-

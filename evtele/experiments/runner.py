@@ -153,7 +153,9 @@ def run_episodes(
         )
         for k in todo
     ]
-    bar = tqdm(total=len(work), desc=desc, unit="ep", file=sys.stderr, disable=not progress, smoothing=0.1)
+    bar = tqdm(
+        total=len(work), desc=desc, unit="ep", file=sys.stderr, disable=not progress, smoothing=0.1
+    )
     t0 = time.perf_counter()
     try:
         if jobs == 1:

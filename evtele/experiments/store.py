@@ -123,11 +123,13 @@ class EpisodeStore:
         try:
             rec = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError) as err:
-            raise ConfigError(f"episode record {p} is unreadable ({err}); delete it and rerun") from err
+            raise ConfigError(
+                f"episode record {p} is unreadable ({err}); delete it and rerun"
+            ) from err
         if rec.get("task_fingerprint") != self.fingerprint:
             raise ConfigError(
-                f"{p} was made with another task configuration "
-                f"(fingerprint {rec.get('task_fingerprint')} != {self.fingerprint}); use a new --out"
+                f"{p} was made with another task configuration (fingerprint "
+                f"{rec.get('task_fingerprint')} != {self.fingerprint}); use a new --out"
             )
         return rec
 

@@ -86,7 +86,9 @@ def check_runs(runs: int, seed0: int = 0, jobs: int = 0) -> None:
         raise ConfigError(f"--jobs must be >= 0 (0 = all cores), got {jobs}")
 
 
-def sweep_keys(task, param: str, values: Sequence[float], runs: int, seed0: int = 0) -> list[EpisodeKey]:
+def sweep_keys(
+    task, param: str, values: Sequence[float], runs: int, seed0: int = 0
+) -> list[EpisodeKey]:
     """The episodes of a sweep: every value of ``param`` times seeds ``seed0 .. seed0+runs-1``."""
     if param not in PARAMS:
         raise ConfigError(f"--param {param!r} is unknown; use one of {', '.join(PARAMS)}")
@@ -145,7 +147,8 @@ def run_sweep(
 ) -> SweepResult:
     """Run (or complete) a sweep and write results.csv and aggregated.csv.
 
-    ``episode_fn`` replaces the episode runner (see :func:`~evtele.experiments.runner.run_episodes`).
+    ``episode_fn`` replaces the episode runner
+    (see :func:`~evtele.experiments.runner.run_episodes`).
     """
     check_runs(runs, seed0, jobs)
     out = Path(out_dir)
@@ -153,7 +156,9 @@ def run_sweep(
     stats = run_episodes(
         task, keys, out, jobs=jobs, progress=progress, desc=f"sweep {param}", episode_fn=episode_fn
     )
-    _append_log(out, log_line(stats, f"sweep {param}={','.join(repr(v) for v in values)} runs={runs}"))
+    _append_log(
+        out, log_line(stats, f"sweep {param}={','.join(repr(v) for v in values)} runs={runs}")
+    )
     summaries = load_summaries(task, keys, out)
     summaries.sort(key=lambda s: (s[param], s["seed"]))
     res_csv = write_csv(out / "results.csv", [result_row(s) for s in summaries], RESULT_COLUMNS)
