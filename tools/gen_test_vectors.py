@@ -1,0 +1,197 @@
+#!/usr/bin/env python3
+"""Write the golden test vectors in interfaces/test_vectors/ (deterministic; no randomness).
+
+For each vector NAME:
+
+- ``NAME.hex``: the encoded message, lowercase hex, 32 bytes per line;
+- ``NAME.classic.frames`` / ``NAME.fd.frames``: every frame of the exchange on
+  the bus in order (data frames, the receiver's flow control, its ack), one per
+  line in candump syntax (``110#...`` classic, ``110##1...`` CAN FD with BRS);
+- ``vectors.json``: the header fields and decoded values of every vector.
+
+The float32 vectors use values that float32 holds exactly, so the JSON
+numbers are the decoded values; the float64 vectors use arbitrary doubles
+(JSON carries them exactly). Usage::
+
+    python tools/gen_test_vectors.py            # (re)write interfaces/test_vectors/
+    python tools/gen_test_vectors.py --check    # exit 1 if the files differ
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from evtele.transport import ids  # noqa: E402
+from evtele.transport.segmentation import IsoTpProfile  # noqa: E402
+from evtele.wire import (  # noqa: E402
+    PROTOCOL_VERSION,
+    AckMsg,
+    Codec,
+    EstimateMsg,
+    Message,
+    MsgType,
+    PolicyMsg,
+    crc32,
+)
+
+DEFAULT_OUT = ROOT / "interfaces" / "test_vectors"
+_DATA_ID = {MsgType.ESTIMATE: ids.EST_DATA, MsgType.POLICY: ids.CTRL_DATA}
+_FC_ID = {MsgType.ESTIMATE: ids.EST_FC, MsgType.POLICY: ids.CTRL_FC}
+_ACK_ID = {MsgType.ESTIMATE: ids.EST_ACK, MsgType.POLICY: ids.CTRL_ACK}
+
+
+def _vectors() -> list[tuple[str, Message, int, str]]:
+    """(name, message, seq, float format), fixed forever once published."""
+    est2 = EstimateMsg(7, [0.5, -1.25], [[0.25, 0.0625], [0.0625, 2.0]])
+    cov4 = np.array(
+        [
+            [1.0, 0.5, 0.25, 0.125],
+            [0.5, 2.0, -0.5, 0.0],
+            [0.25, -0.5, 3.0, 0.75],
+            [0.125, 0.0, 0.75, 4.0],
+        ]
+    )
+    est4 = EstimateMsg(1234, [0.0, 3.140625, -2.5, 1024.0], cov4 / 16)
+    cov4_64 = np.array(
+        [
+            [0.1, 1 / 3, 0.0, -2e-9],
+            [1 / 3, 2.718281828459045, 1e-300, 0.0],
+            [0.0, 1e-300, 6.02214076e23, -0.7],
+            [-2e-9, 0.0, -0.7, 1.0000000000000002],
+        ]
+    )
+    est4_64 = EstimateMsg(4294967295, [0.1, -1e-7, 3.141592653589793, 1e10], cov4_64)
+    k, i, j = np.meshgrid(np.arange(3), np.arange(2), np.arange(4), indexing="ij")
+    pol3 = PolicyMsg(100, k - i + 0.25 * j, -0.5 * np.arange(3)[:, None] + np.arange(2)[None, :])
+    pol3_64 = PolicyMsg(100, 0.1 * (k - i) + j / 3, 0.1 * np.arange(6).reshape(3, 2))
+    k, i, j = np.meshgrid(np.arange(103), np.arange(2), np.arange(4), indexing="ij")
+    long_F = ((k * 8 + i * 4 + j) % 97 - 48) / 8.0
+    long_r = (np.arange(206).reshape(103, 2) % 13 - 6) / 4.0
+    pol103 = PolicyMsg(1900, long_F, long_r)
+    return [
+        ("estimate_nx2_f32", est2, 0, "float32"),
+        ("estimate_nx4_f32", est4, 1, "float32"),
+        ("estimate_nx4_f64", est4_64, 65535, "float64"),
+        ("policy_nx4_nu2_m3_f32", pol3, 0, "float32"),
+        ("policy_nx4_nu2_m3_f64", pol3_64, 513, "float64"),
+        ("policy_nx4_nu2_m103_f32", pol103, 2, "float32"),
+        ("ack_estimate_seq1", AckMsg(MsgType.ESTIMATE, 1), 1, "float32"),
+        ("ack_policy_seq65535", AckMsg(MsgType.POLICY, 65535), 65535, "float32"),
+    ]
+
+
+def _hex_lines(data: bytes) -> str:
+    return "".join(data[i : i + 32].hex() + "\n" for i in range(0, len(data), 32))
+
+
+def _frame_line(can_id: int, data: bytes, fd: bool) -> str:
+    return f"{can_id:03X}#" + ("#1" if fd else "") + data.hex().upper()
+
+
+def _exchange(msg_type: MsgType, payload: bytes, seq: int, fd: bool) -> list[str]:
+    """Every frame on the bus for one message: data, flow control, ack."""
+    profile = IsoTpProfile(fd=fd)
+    data_frames = profile.segment(payload)
+    lines = [_frame_line(_DATA_ID[msg_type], data_frames[0], fd)]
+    if len(data_frames) > 1:  # multi-frame: the receiver answers the first frame
+        lines.append(_frame_line(_FC_ID[msg_type], profile.flow_control(), fd))
+        lines += [_frame_line(_DATA_ID[msg_type], f, fd) for f in data_frames[1:]]
+    ack = Codec().encode(AckMsg(msg_type, seq))
+    lines.append(_frame_line(_ACK_ID[msg_type], ack, fd))
+    return lines
+
+
+def _fields(msg: Message) -> dict[str, object]:
+    if isinstance(msg, EstimateMsg):
+        iu = np.triu_indices(msg.nx)
+        return {
+            "step": msg.step,
+            "nx": msg.nx,
+            "mean": msg.mean.tolist(),
+            "cov": msg.cov.tolist(),
+            "cov_upper": msg.cov[iu].tolist(),
+        }
+    if isinstance(msg, PolicyMsg):
+        return {
+            "k0": msg.k0,
+            "horizon": msg.horizon,
+            "nx": msg.nx,
+            "nu": msg.nu,
+            "F": msg.F.tolist(),
+            "r": msg.r.tolist(),
+        }
+    return {"acked_type": msg.acked.name, "acked_seq": msg.seq}
+
+
+def generate(out: Path) -> list[Path]:
+    """Write every vector file into ``out``; returns the paths written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    index = []
+    for name, msg, seq, fmt in _vectors():
+        codec = Codec(fmt)  # type: ignore[arg-type]
+        data, decoded = codec.roundtrip(msg, seq)
+        assert decoded == msg, f"{name}: values are not exact in {fmt}"
+        (out / f"{name}.hex").write_text(_hex_lines(data))
+        written.append(out / f"{name}.hex")
+        entry: dict[str, object] = {
+            "name": name,
+            "file": f"{name}.hex",
+            "msg_type": codec.unpack(data).msg_type.name,
+            "msg_type_code": data[1],
+            "version": PROTOCOL_VERSION,
+            "seq": seq,
+            "size": len(data),
+            "crc32": f"{crc32(data[:-4]):08x}",
+        }
+        if isinstance(msg, AckMsg):
+            frame = {"classic": [_frame_line(ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, False)],
+                     "fd": [_frame_line(ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, True)]}
+        else:
+            entry["float_format"] = fmt
+            msg_type = MsgType.ESTIMATE if isinstance(msg, EstimateMsg) else MsgType.POLICY
+            frame = {"classic": _exchange(msg_type, data, seq, False), "fd": _exchange(msg_type, data, seq, True)}
+        for bus, lines in frame.items():
+            path = out / f"{name}.{bus}.frames"
+            path.write_text("\n".join(lines) + "\n")
+            written.append(path)
+            entry[f"frames_{bus}"] = {"file": path.name, "count": len(lines)}
+        entry["fields"] = _fields(msg)
+        index.append(entry)
+    index_path = out / "vectors.json"
+    index_path.write_text(json.dumps({"protocol_version": PROTOCOL_VERSION, "vectors": index}, indent=1) + "\n")
+    written.append(index_path)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    parser.add_argument("--check", action="store_true", help="compare with --out instead of writing")
+    args = parser.parse_args(argv)
+    if not args.check:
+        for path in generate(args.out):
+            print(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+        return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        fresh = generate(Path(tmp))
+        stale = [p.name for p in fresh if not (args.out / p.name).is_file()
+                 or (args.out / p.name).read_bytes() != p.read_bytes()]
+    if stale:
+        print("differ from the generator:", ", ".join(stale))
+        return 1
+    print(f"{len(fresh)} files match")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
