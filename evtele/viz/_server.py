@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import threading
+import warnings
 from typing import TYPE_CHECKING
 
 from evtele.errors import EvteleError
@@ -88,7 +89,10 @@ class MeshcatServer:
         self.zmq_url = urls["zmq_url"]
         self.web_url = urls["web_url"]
         self.pid = self._proc.pid
-        import meshcat
+        with warnings.catch_warnings():
+            # meshcat 0.3.2 imports zmq.eventloop.ioloop, deprecated since pyzmq 17
+            warnings.filterwarnings("ignore", "zmq.eventloop.ioloop", DeprecationWarning)
+            import meshcat
 
         # meshcat's client prints the URL on connect; a library should not print
         with contextlib.redirect_stdout(io.StringIO()):

@@ -27,12 +27,16 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import meshcat
-import meshcat.geometry as mg
-import meshcat.transformations as mtf
 import numpy as np
 import pinocchio as pin
-from pinocchio.visualize import MeshcatVisualizer
+
+with warnings.catch_warnings():
+    # meshcat 0.3.2 imports zmq.eventloop.ioloop, deprecated since pyzmq 17
+    warnings.filterwarnings("ignore", "zmq.eventloop.ioloop is deprecated", DeprecationWarning)
+    import meshcat
+    import meshcat.geometry as mg
+    import meshcat.transformations as mtf
+    from pinocchio.visualize import MeshcatVisualizer
 
 from evtele.errors import EvteleError
 from evtele.robot import RobotModel
