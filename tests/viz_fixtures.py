@@ -37,6 +37,10 @@ __all__ = [
     "external_references",
     "colour_counts",
     "shows_arm_scene",
+    "listening_addresses",
+    "arm_episode_dir",
+    "arm_replay_html",
+    "OUT_DIR",
 ]
 
 #: start and goal of the paper's reaching task (Sec. IV) for the two-link arm
@@ -286,21 +290,25 @@ def external_references(page: str) -> list[str]:
 
 
 # ---------------------------------------------------------- screenshot check
-#: (hue range in degrees, minimum saturation) of what the replay of the
-#: two-link arm must show: link 1, link 2 (the URDF's colours), the ghost
-#: (LEGEND.ghost over the background) and the trail (LEGEND.trail)
-ARM_COLOUR_CLASSES: dict[str, tuple[float, float, float]] = {
-    "link1_orange": (12.0, 36.0, 0.55),
-    "link2_blue": (205.0, 224.0, 0.65),
-    "ghost_violet": (238.0, 280.0, 0.30),
-    "trail_teal": (168.0, 196.0, 0.45),
+#: (hue range in degrees, minimum saturation, minimum value) of what the
+#: replay of the two-link arm must show: link 1 and link 2 (the URDF's
+#: colours), the ghost (LEGEND.ghost over the scene) and the trail
+#: (LEGEND.trail). The ranges leave out meshcat's background gradient, which
+#: runs from light blue (hue 205, saturation 0.47) to navy (hue 240, value 0.45).
+ARM_COLOUR_CLASSES: dict[str, tuple[float, float, float, float]] = {
+    "link1_orange": (12.0, 36.0, 0.55, 0.5),
+    "link2_blue": (205.0, 224.0, 0.70, 0.55),
+    "ghost_violet": (244.0, 285.0, 0.30, 0.5),
+    "trail_teal": (168.0, 196.0, 0.45, 0.4),
 }
 #: pixels per class, after removing 1-pixel lines and edges (axes, grid, text)
 MIN_CLASS_PIXELS = 300
 
 
 def colour_counts(
-    png: str | Path, reference_png: str | Path, classes: dict[str, tuple[float, float, float]]
+    png: str | Path,
+    reference_png: str | Path,
+    classes: dict[str, tuple[float, float, float, float]],
 ) -> dict[str, int]:
     """Pixels of each colour class that differ from the reference image.
 
@@ -321,8 +329,8 @@ def colour_counts(
     hsv = rgb_to_hsv(a)
     hue, sat, val = hsv[..., 0] * 360.0, hsv[..., 1], hsv[..., 2]
     out = {}
-    for name, (h0, h1, s_min) in classes.items():
-        m = changed & (hue >= h0) & (hue <= h1) & (sat >= s_min) & (val > 0.25)
+    for name, (h0, h1, s_min, v_min) in classes.items():
+        m = changed & (hue >= h0) & (hue <= h1) & (sat >= s_min) & (val >= v_min)
         core = m.copy()
         core[1:, :] &= m[:-1, :]
         core[:-1, :] &= m[1:, :]
@@ -365,3 +373,35 @@ def arm_replay_html() -> Path:
     from evtele.viz import write_replay_html
 
     return write_replay_html(arm_episode_dir(), OUT_DIR / "arm" / "replay.html")
+
+
+# ----------------------------------------------------------- socket checks
+def listening_addresses(pid: int) -> list[tuple[str, int]]:
+    """``(ip, port)`` of the TCP sockets process ``pid`` listens on (Linux /proc)."""
+    import socket
+
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        m = re.fullmatch(r"socket:\[(\d+)\]", link)
+        if m:
+            inodes.add(m.group(1))
+    out = []
+    for family, af in (("tcp", socket.AF_INET), ("tcp6", socket.AF_INET6)):
+        path = Path(f"/proc/{pid}/net/{family}")
+        if not path.is_file():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            f = line.split()
+            local, state, inode = f[1], f[3], f[9]
+            if state != "0A" or inode not in inodes:  # 0A = LISTEN
+                continue
+            ip_hex, port_hex = local.split(":")
+            raw = bytes.fromhex(ip_hex)
+            # /proc prints each 32-bit word in host (little-endian) order
+            raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+            out.append((socket.inet_ntop(af, raw), int(port_hex, 16)))
+    return out
