@@ -54,7 +54,9 @@ def test_missing_and_misshapen_arrays_are_named(tmp_path: Path) -> None:
         load_episode(d)
     arrays["x_check"] = np.zeros((29, 4))
     np.savez(d / "episode.npz", **arrays)
-    with pytest.raises(EpisodeFileError, match=r"'x_check' has shape \(29, 4\), expected \(30, 4\)"):
+    with pytest.raises(
+        EpisodeFileError, match=r"'x_check' has shape \(29, 4\), expected \(30, 4\)"
+    ):
         load_episode(d)
 
 

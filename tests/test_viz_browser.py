@@ -74,12 +74,18 @@ def shots(chromium: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, 
     t = view_time_s()
     with serve_directory(html.parent) as base:
         shot = chromium_screenshot(
-            chromium, f"{base}/{html.name}#t={t:.2f}", html.parent / "replay.png",
-            profile_dir=profile, size=SIZE,
+            chromium,
+            f"{base}/{html.name}#t={t:.2f}",
+            html.parent / "replay.png",
+            profile_dir=profile,
+            size=SIZE,
         )
         ref = chromium_screenshot(
-            chromium, f"{base}/{html.name}#t={t:.2f}&hide=1",
-            html.parent / "replay_reference.png", profile_dir=profile, size=SIZE,
+            chromium,
+            f"{base}/{html.name}#t={t:.2f}&hide=1",
+            html.parent / "replay_reference.png",
+            profile_dir=profile,
+            size=SIZE,
         )
     return {"replay": shot, "reference": ref}
 
@@ -111,8 +117,11 @@ def test_checker_rejects_a_page_with_only_background_and_grid(
     empty = _empty_scene_page(OUT_DIR / "empty")
     with serve_directory(empty.parent) as base:
         png = chromium_screenshot(
-            chromium, f"{base}/{empty.name}", empty.parent / "empty.png",
-            profile_dir=tmp_path / "profile", size=SIZE,
+            chromium,
+            f"{base}/{empty.name}",
+            empty.parent / "empty.png",
+            profile_dir=tmp_path / "profile",
+            size=SIZE,
         )
     ok, counts = shows_arm_scene(png, shots["reference"])
     assert not ok, f"an empty scene passed the check: {counts}"
@@ -126,8 +135,11 @@ def test_live_viewer_page_shows_the_arm(chromium: str, tmp_path: Path) -> None:
     empty = _empty_scene_page(tmp_path / "empty")
     with serve_directory(empty.parent) as base:
         ref = chromium_screenshot(
-            chromium, f"{base}/{empty.name}", tmp_path / "empty.png",
-            profile_dir=tmp_path / "profile", size=SIZE,
+            chromium,
+            f"{base}/{empty.name}",
+            tmp_path / "empty.png",
+            profile_dir=tmp_path / "profile",
+            size=SIZE,
         )
     viewer = LiveViewer("two_link_arm", ep.x_goal, max_fps=None)
     with contextlib.closing(viewer):
@@ -138,7 +150,10 @@ def test_live_viewer_page_shows_the_arm(chromium: str, tmp_path: Path) -> None:
             )
         assert viewer.url.startswith("http://127.0.0.1:")
         png = chromium_screenshot(
-            chromium, viewer.url, OUT_DIR / "live.png", profile_dir=tmp_path / "profile",
+            chromium,
+            viewer.url,
+            OUT_DIR / "live.png",
+            profile_dir=tmp_path / "profile",
             size=SIZE,
         )
     ok, counts = shows_arm_scene(png, ref)

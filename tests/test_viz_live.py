@@ -70,3 +70,15 @@ def test_drawing_is_throttled_but_cues_are_not_lost(tmp_path: Path) -> None:
         viewer._last_draw = -np.inf  # the next step is drawn: both cues light up
         viewer.update(50, ep.x_true[49], ep.x_hat[49], ep.x_check[49], False, False)
         assert ("est_halo", True) in shown and ("policy_ring", True) in shown
+
+
+def test_realtime_paces_updates_to_the_sampling_time(tmp_path: Path) -> None:
+    import time
+
+    ep = load_episode(write_synthetic_episode(tmp_path, n_steps=30, replan_every=10))
+    with LiveViewer("two_link_arm", ep.x_goal, realtime=True) as viewer:
+        t0 = time.perf_counter()
+        for k in range(ep.n_steps):
+            viewer.update(k, ep.x_true[k], ep.x_hat[k], ep.x_check[k], False, False)
+        elapsed = time.perf_counter() - t0
+    assert elapsed >= (ep.n_steps - 1) * ep.ts_s * 0.99

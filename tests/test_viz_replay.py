@@ -121,9 +121,18 @@ def test_auto_decimation_caps_the_number_of_keyframes() -> None:
 def test_example_script_writes_replay_and_plot(tmp_path: Path) -> None:
     ep_dir = write_synthetic_episode(tmp_path / "ep", n_steps=150, replan_every=50)
     proc = subprocess.run(
-        [sys.executable, str(REPO / "examples" / "replay_episode.py"), str(ep_dir),
-         "--decimation", "2"],
-        capture_output=True, text=True, timeout=120, cwd=REPO, check=False,
+        [
+            sys.executable,
+            str(REPO / "examples" / "replay_episode.py"),
+            str(ep_dir),
+            "--decimation",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+        check=False,
     )
     assert proc.returncode == 0, proc.stderr
     assert (ep_dir / "replay.html").stat().st_size > 0

@@ -351,7 +351,9 @@ def shows_arm_scene(png: str | Path, reference_png: str | Path) -> tuple[bool, d
 # ------------------------------------------------------ shared test artifacts
 #: where the viz tests leave what a person may want to look at
 #: (episode, replay.html, replay.png, plot.png); ignored by git (out/)
-OUT_DIR = Path(os.environ.get("EVTELE_TEST_OUT", Path(__file__).resolve().parent.parent / "out" / "test_viz"))
+OUT_DIR = Path(
+    os.environ.get("EVTELE_TEST_OUT", Path(__file__).resolve().parent.parent / "out" / "test_viz")
+)
 
 
 @functools.cache

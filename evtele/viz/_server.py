@@ -53,9 +53,7 @@ class MeshcatServer:
         env = dict(os.environ)
         # the child must import this same evtele, even when it is not installed
         pkg_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (pkg_root, env.get("PYTHONPATH", "")) if p
-        )
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH", "")) if p)
         self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
             [sys.executable, "-u", "-m", "evtele.viz._server"],
             stdout=subprocess.PIPE,

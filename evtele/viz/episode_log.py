@@ -182,7 +182,9 @@ def _check_shapes(log: EpisodeLog, src: Path) -> None:
                 f"(K={K} steps, nx={nx}, C={C} decision steps)"
             )
     if log.u.ndim != 2 or log.u.shape[0] != K:
-        raise EpisodeFileError(f"{str(src)!r}: array 'u' has shape {log.u.shape}, expected [K={K}, nu]")
+        raise EpisodeFileError(
+            f"{str(src)!r}: array 'u' has shape {log.u.shape}, expected [K={K}, nu]"
+        )
     if C and (log.ctrl_steps.min() < 0 or log.ctrl_steps.max() >= K):
         raise EpisodeFileError(f"{str(src)!r}: ctrl_steps must lie in 0..{K - 1}")
     if not (log.ts_s > 0):

@@ -44,8 +44,11 @@ class LiveViewer:
     (at most ``max_beads``, the oldest are reused); the estimate halo stays lit
     ``est_flash_steps`` steps after an estimate is sent, the policy ring
     ``policy_flash_steps`` after a policy is sent (defaults: 0.15 s and 0.5 s).
-    ``url`` is the page to open; with ``open_browser=True`` it is opened in the
-    default browser. Call :meth:`close` (or use ``with``) to stop the server.
+    ``realtime=True`` makes :meth:`update` wait until step ``k`` is due in
+    wall-clock time (``k * ts_s`` after the first update), so that a fast
+    simulation plays at the robot's speed. ``url`` is the page to open; with
+    ``open_browser=True`` it is opened in the default browser. Call
+    :meth:`close` (or use ``with``) to stop the server.
     """
 
     def __init__(
@@ -58,6 +61,7 @@ class LiveViewer:
         est_flash_steps: int | None = None,
         policy_flash_steps: int | None = None,
         max_fps: float | None = 30.0,
+        realtime: bool = False,
         open_browser: bool = False,
     ) -> None:
         from evtele.viz._server import MeshcatServer
@@ -84,6 +88,8 @@ class LiveViewer:
         self._policy_pending = False
         self._last_draw = -np.inf
         self._camera_set = False
+        self._realtime = bool(realtime)
+        self._t0: float | None = None
         self.frames_drawn = 0
         log.info("live viewer at %s", self.url)
         if open_browser:
@@ -126,6 +132,13 @@ class LiveViewer:
             self._est_until = k + self.est_flash_steps
             self._est_pending = True
         now = time.perf_counter()
+        if self._realtime:
+            if self._t0 is None:
+                self._t0 = now - k * robot.ts_s
+            due = self._t0 + k * robot.ts_s  # a fixed schedule, never re-anchored
+            if due > now:
+                time.sleep(due - now)
+                now = time.perf_counter()
         if now - self._last_draw < self._min_period_s:
             return
         self._last_draw = now

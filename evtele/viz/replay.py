@@ -263,7 +263,7 @@ def _decorate(page: str, title: str, legend) -> str:  # type: ignore[no-untyped-
     page = page[:script_open] + hook + page[script_open:]
     rows = "".join(
         f'<div><span style="display:inline-block;width:10px;height:10px;margin-right:6px;'
-        f'background:rgba({round(255 * c[0])},{round(255 * c[1])},{round(255 * c[2])},'
+        f"background:rgba({round(255 * c[0])},{round(255 * c[1])},{round(255 * c[2])},"
         f'{max(c[3], 0.6):.2f})"></span>{html_lib.escape(label)}</div>'
         for label, c in legend.rows()
     )
@@ -275,4 +275,3 @@ def _decorate(page: str, title: str, legend) -> str:  # type: ignore[no-untyped-
     page = page.replace("<title>MeshCat</title>", f"<title>{html_lib.escape(title)}</title>", 1)
     end = page.rfind("</body>")
     return page[:end] + box + page[end:]
-

@@ -228,7 +228,9 @@ class EpisodeScene:
         self._mark_material = _material(legend.policy_cue)
 
     # ----------------------------------------------------------------- trail
-    def add_bead(self, index: int, position: np.ndarray, *, visible: bool = True) -> meshcat.path.Path:
+    def add_bead(
+        self, index: int, position: np.ndarray, *, visible: bool = True
+    ) -> meshcat.path.Path:
         """Create trail bead ``index`` at ``position [3]``; returns its path."""
         node = self.root[f"trail/b{index:05d}"]
         node.set_object(mg.Sphere(self.bead_radius_m), self._bead_material)
@@ -240,7 +242,9 @@ class EpisodeScene:
     def move_bead(self, index: int, position: np.ndarray) -> None:
         self.root[f"trail/b{index:05d}"].set_transform(mtf.translation_matrix(position))
 
-    def add_policy_mark(self, index: int, position: np.ndarray, *, visible: bool = True) -> meshcat.path.Path:
+    def add_policy_mark(
+        self, index: int, position: np.ndarray, *, visible: bool = True
+    ) -> meshcat.path.Path:
         """A magenta bead on the trail where policy ``index`` arrived."""
         node = self.root[f"trail/p{index:05d}"]
         node.set_object(mg.Sphere(2.2 * self.bead_radius_m), self._mark_material)
