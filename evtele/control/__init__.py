@@ -1,0 +1,34 @@
+"""The controller block C of the paper's Fig. 3: costs, policies, LQR and iLQG (eqs. (4)-(10)).
+
+Public names are re-exported here; see each module for the maths.
+"""
+
+from evtele.control.costs import Cost, QuadraticCost, StageDerivatives, paper_arm_cost
+from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings
+from evtele.control.policies import (
+    AffinePolicy,
+    LQRPolicy,
+    OpenLoopPolicy,
+    Policy,
+    PolicyStepError,
+    policy_cost,
+    rollout_policy,
+)
+
+__all__ = [
+    "Cost",
+    "QuadraticCost",
+    "StageDerivatives",
+    "paper_arm_cost",
+    "Policy",
+    "OpenLoopPolicy",
+    "AffinePolicy",
+    "LQRPolicy",
+    "PolicyStepError",
+    "policy_cost",
+    "rollout_policy",
+    "ILQGSettings",
+    "ILQGSolver",
+    "ILQGResult",
+    "ILQGTimings",
+]

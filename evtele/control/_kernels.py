@@ -1,0 +1,441 @@
+"""Compiled inner loops of the controller (numba, ``cache=True``).
+
+Why numba: the matrices of one knot are tiny (``nx <= ~14``). A numpy call on
+a 4x4 array costs about a microsecond of dispatch, and a Riccati step needs
+a few dozen of them, so a per-knot numpy loop spends nearly all its time in
+overhead. These kernels do the same arithmetic in plain loops, on
+preallocated buffers, without allocating.
+
+Everything here is private; :mod:`evtele.control.dynamics` and
+:mod:`evtele.control.ilqg` are the callers. Kernels are compiled on first
+use and cached on disk (``__pycache__``), so only the first process pays the
+compile time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Return codes of backward_sweep.
+SWEEP_DONE = 0
+SWEEP_NEEDS_QP = 1
+SWEEP_NOT_PD = 2
+
+
+@njit(cache=True)
+def affine_input(t, xs, us, F, r, lohi, clip):  # pragma: no cover - compiled
+    """``us[t] = clip(F[t] @ xs[t] + r[t])`` (the policy of eq. (10))."""
+    nu, nx = F.shape[1], F.shape[2]
+    for j in range(nu):
+        s = r[t, j]
+        for i in range(nx):
+            s += F[t, j, i] * xs[t, i]
+        if clip:
+            if s < lohi[0, j]:
+                s = lohi[0, j]
+            elif s > lohi[1, j]:
+                s = lohi[1, j]
+        us[t, j] = s
+
+
+@njit(cache=True)
+def euler_post(t, xs, us, F, r, lohi, dt, clip, ddq):  # pragma: no cover - compiled
+    """Semi-implicit Euler ``x_{t+1}`` from ``xs[t]`` and ``a = ddq``, then ``us[t+1]``."""
+    nx = xs.shape[1]
+    nv = ddq.shape[0]
+    nq = nx - nv
+    for i in range(nv):
+        xs[t + 1, nq + i] = xs[t, nq + i] + dt * ddq[i]
+    for i in range(nq):
+        xs[t + 1, i] = xs[t, i] + dt * xs[t + 1, nq + i]
+    if t + 1 < us.shape[0]:
+        affine_input(t + 1, xs, us, F, r, lohi, clip)
+
+
+@njit(cache=True)
+def euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu):  # pragma: no cover - compiled
+    """``Fx[t]``, ``Fu[t]`` of semi-implicit Euler from the ABA derivatives.
+
+    ``v+ = v + dt a``, ``q+ = q + dt v+``, so the velocity rows are
+    ``[dt da_dq, I + dt da_dv | dt M^-1]`` and the position rows are ``dt``
+    times them plus ``[I, 0 | 0]``.
+    """
+    nv = minv.shape[0]
+    nq = Fx.shape[1] - nv
+    for i in range(nv):
+        for j in range(nq):
+            Fx[t, nq + i, j] = dt * da_dq[i, j]
+        for j in range(nv):
+            Fx[t, nq + i, nq + j] = dt * da_dv[i, j]
+        Fx[t, nq + i, nq + i] += 1.0
+        for j in range(nv):
+            Fu[t, nq + i, j] = dt * minv[i, j]
+    for i in range(nq):
+        for j in range(nq + nv):
+            Fx[t, i, j] = dt * Fx[t, nq + i, j]
+        Fx[t, i, i] += 1.0
+        for j in range(nv):
+            Fu[t, i, j] = dt * Fu[t, nq + i, j]
+
+
+@njit(cache=True)
+def euler_post_jac(
+    t, xs, us, F, r, lohi, dt, clip, ddq, da_dq, da_dv, minv, Fx, Fu
+):  # pragma: no cover - compiled
+    """:func:`euler_jacobians` at knot ``t`` then :func:`euler_post` (one call per knot)."""
+    euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
+    euler_post(t, xs, us, F, r, lohi, dt, clip, ddq)
+
+
+@njit(cache=True)
+def _cholesky(A, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of ``A`` into ``L``; False if ``A`` is not positive definite."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            if i == j:
+                if not (s > 0.0):
+                    return False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+        for j in range(i + 1, n):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _chol_solve_neg(L, b, out):  # pragma: no cover - compiled
+    """``out = -(L L^T)^-1 b`` for a vector ``b``."""
+    n = L.shape[0]
+    for i in range(n):
+        s = b[i]
+        for p in range(i):
+            s -= L[i, p] * out[p]
+        out[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for p in range(i + 1, n):
+            s -= L[p, i] * out[p]
+        out[i] = s / L[i, i]
+    for i in range(n):
+        out[i] = -out[i]
+
+
+@njit(cache=True)
+def _chol_solve_neg_mat(L, B, out, col):  # pragma: no cover - compiled
+    """``out = -(L L^T)^-1 B`` for a matrix ``B [n, m]``, using ``col [n]`` as scratch."""
+    n, m = B.shape
+    for c in range(m):
+        for i in range(n):
+            col[i] = B[i, c]
+        _chol_solve_neg(L, col, col)  # in place: entry i is read before it is written
+        for i in range(n):
+            out[i, c] = col[i]
+
+
+@njit(cache=True)
+def knot_q(t, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, Qx, Qu, Qxx, Quu, Qux, VA, VB):  # pragma: no cover
+    """Quadratic model of ``Q = g + V'(f)`` at knot ``t`` (Tassa et al.'s ``Q`` terms).
+
+    ``Qx = lx + A^T Vx'``, ``Qu = lu + B^T Vx'``, ``Qxx = lxx + A^T Vxx' A``,
+    ``Quu = luu + B^T Vxx' B``, ``Qux = lux + B^T Vxx' A`` with ``A = Fx[t]``,
+    ``B = Fu[t]`` and ``V' = V[t+1]``.
+    """
+    nx = Fx.shape[1]
+    nu = Fu.shape[2]
+    A = Fx[t]
+    B = Fu[t]
+    vx = Vx[t + 1]
+    vxx = Vxx[t + 1]
+    for i in range(nx):
+        for j in range(nx):
+            s = 0.0
+            for p in range(nx):
+                s += vxx[i, p] * A[p, j]
+            VA[i, j] = s
+        for j in range(nu):
+            s = 0.0
+            for p in range(nx):
+                s += vxx[i, p] * B[p, j]
+            VB[i, j] = s
+    for i in range(nx):
+        s = lx[t, i]
+        for p in range(nx):
+            s += A[p, i] * vx[p]
+        Qx[i] = s
+        for j in range(i, nx):
+            s = lxx[t, i, j]
+            for p in range(nx):
+                s += A[p, i] * VA[p, j]
+            Qxx[i, j] = s
+            Qxx[j, i] = s
+    for i in range(nu):
+        s = lu[t, i]
+        for p in range(nx):
+            s += B[p, i] * vx[p]
+        Qu[i] = s
+        for j in range(i, nu):
+            s = luu[t, i, j]
+            for p in range(nx):
+                s += B[p, i] * VB[p, j]
+            Quu[i, j] = s
+            Quu[j, i] = s
+        for j in range(nx):
+            s = lux[t, i, j]
+            for p in range(nx):
+                s += B[p, i] * VA[p, j]
+            Qux[i, j] = s
+
+
+@njit(cache=True)
+def finish_knot(t, k, K, Qx, Qu, Qxx, Quu, Qux, Vx, Vxx, dV, xreg):  # pragma: no cover - compiled
+    """Value function at knot ``t`` given the step ``k[t]`` and gain ``K[t]``.
+
+    ``Vx = Qx + K^T Quu k + K^T Qu + Qux^T k`` and
+    ``Vxx = Qxx + K^T Quu K + K^T Qux + Qux^T K`` (unregularised ``Quu``,
+    Tassa, Erez, Todorov 2012), symmetric by construction. Accumulates the
+    expected cost change terms ``dV[0] += k^T Qu``, ``dV[1] += 1/2 k^T Quu k``.
+    ``xreg`` is added to the diagonal of ``Vxx[t]`` (state regularisation).
+    """
+    nx = Qx.shape[0]
+    nu = Qu.shape[0]
+    kt = k[t]
+    Kt = K[t]
+    # w = Quu k + Qu  (so Vx = Qx + K^T w + Qux^T k)
+    d1 = 0.0
+    d2 = 0.0
+    for i in range(nu):
+        s = 0.0
+        for j in range(nu):
+            s += Quu[i, j] * kt[j]
+        d2 += 0.5 * kt[i] * s
+        d1 += kt[i] * Qu[i]
+    dV[0] += d1
+    dV[1] += d2
+    for a in range(nx):
+        s = Qx[a]
+        for i in range(nu):
+            w = Qu[i]
+            for j in range(nu):
+                w += Quu[i, j] * kt[j]
+            s += Kt[i, a] * w + Qux[i, a] * kt[i]
+        Vx[t, a] = s
+    for a in range(nx):
+        for b in range(a, nx):
+            s = Qxx[a, b]
+            for i in range(nu):
+                # (Quu K)[i, b]
+                w = 0.0
+                for j in range(nu):
+                    w += Quu[i, j] * Kt[j, b]
+                s += Kt[i, a] * (w + Qux[i, b]) + Qux[i, a] * Kt[i, b]
+            Vxx[t, a, b] = s
+            Vxx[t, b, a] = s
+        Vxx[t, a, a] += xreg
+
+
+@njit(cache=True)
+def backward_sweep(
+    t_start, mu, xreg, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, k, K, us, lohi, has_limits,
+    Qx, Qu, Qxx, Quu, Qux, Hreg, L, VA, VB, col, dV,
+):  # pragma: no cover - compiled
+    """Riccati recursion of iLQG from knot ``t_start`` down to 0 (eq. (10)'s ``F_k``).
+
+    ``Vx[T]``, ``Vxx[T]`` (terminal) and ``Vx[t_start+1]``... must be set. At
+    each knot the unconstrained step ``k = -(Quu + mu I)^-1 Qu``,
+    ``K = -(Quu + mu I)^-1 Qux`` is taken unless ``us[t] + k`` leaves the
+    torque box (``mu``: control regularisation, ``xreg``: added to each
+    ``Vxx[t]``); then the sweep stops and returns ``(SWEEP_NEEDS_QP, t)`` with
+    that knot's ``Q`` terms in the scratch buffers, for the caller to solve
+    the box QP. ``(SWEEP_NOT_PD, t)``: ``Quu + mu I`` is not positive
+    definite at ``t``. ``(SWEEP_DONE, -1)``: all knots done.
+    """
+    nu = Qu.shape[0]
+    for t in range(t_start, -1, -1):
+        knot_q(t, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, Qx, Qu, Qxx, Quu, Qux, VA, VB)
+        for i in range(nu):
+            for j in range(nu):
+                Hreg[i, j] = Quu[i, j]
+            Hreg[i, i] += mu
+        if not _cholesky(Hreg, L):
+            return SWEEP_NOT_PD, t
+        _chol_solve_neg(L, Qu, k[t])
+        _chol_solve_neg_mat(L, Qux, K[t], col)
+        if has_limits:
+            for i in range(nu):
+                ui = us[t, i] + k[t, i]
+                if ui < lohi[0, i] or ui > lohi[1, i]:
+                    return SWEEP_NEEDS_QP, t
+        finish_knot(t, k, K, Qx, Qu, Qxx, Quu, Qux, Vx, Vxx, dV, xreg)
+    return SWEEP_DONE, -1
+
+
+@njit(cache=True)
+def affine_offsets(us, xs, K, k, alpha, r):  # pragma: no cover - compiled
+    """``r[t] = us[t] + alpha k[t] - K[t] xs[t]``: the policy ``u = K x + r`` of a trial step."""
+    T, nu, nx = K.shape
+    for t in range(T):
+        for j in range(nu):
+            s = us[t, j] + alpha * k[t, j]
+            for i in range(nx):
+                s -= K[t, j, i] * xs[t, i]
+            r[t, j] = s
+
+
+# ----------------------------------------------------------------- box QP
+@njit(cache=True)
+def _kkt(H, g, lo, hi, y):  # pragma: no cover - compiled
+    n = y.shape[0]
+    worst = 0.0
+    for i in range(n):
+        s = g[i]
+        for j in range(n):
+            s += H[i, j] * y[j]
+        p = y[i] - s
+        if p < lo[i]:
+            p = lo[i]
+        elif p > hi[i]:
+            p = hi[i]
+        e = abs(y[i] - p)
+        if e > worst:
+            worst = e
+    return worst
+
+
+@njit(cache=True)
+def _mark_clamped(H, g, lo, hi, y, clamped):  # pragma: no cover - compiled
+    n = y.shape[0]
+    for i in range(n):
+        s = g[i]
+        for j in range(n):
+            s += H[i, j] * y[j]
+        tol = 1e-9 * (1.0 + abs(y[i]))
+        clamped[i] = (y[i] - lo[i] <= tol and s > 0.0) or (hi[i] - y[i] <= tol and s < 0.0)
+
+
+@njit(cache=True)
+def _free_solve(H, clamped, rhs, out, Hf, Lf, col):  # pragma: no cover - compiled
+    """``out_f = H_ff^-1 rhs_f`` (Cholesky of the free block); False if not positive definite."""
+    n = H.shape[0]
+    m = 0
+    for i in range(n):
+        if not clamped[i]:
+            m2 = 0
+            for j in range(n):
+                if not clamped[j]:
+                    Hf[m, m2] = H[i, j]
+                    m2 += 1
+            col[m] = rhs[i]
+            m += 1
+    if m == 0:
+        return True
+    if not _cholesky(Hf[:m, :m], Lf[:m, :m]):
+        return False
+    tmp = col[:m]
+    _chol_solve_neg(Lf[:m, :m], tmp, tmp)
+    m = 0
+    for i in range(n):
+        if not clamped[i]:
+            out[i] = -tmp[m]
+            m += 1
+    return True
+
+
+@njit(cache=True)
+def box_polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs):  # pragma: no cover - compiled
+    """Active-set refinement of a box-QP point ``y``; returns ``(kkt, polished)``.
+
+    Marks the clamped set of ``y``, puts those entries exactly on their bound,
+    solves the free block exactly and keeps the result if it is feasible and
+    its KKT residual is not worse. ``y`` and ``clamped`` are updated in place.
+    """
+    n = y.shape[0]
+    _mark_clamped(H, g, lo, hi, y, clamped)
+    k0 = _kkt(H, g, lo, hi, y)
+    for i in range(n):
+        if clamped[i]:
+            yp[i] = lo[i] if y[i] - lo[i] < hi[i] - y[i] else hi[i]
+        else:
+            yp[i] = 0.0
+    for i in range(n):
+        s = -g[i]
+        for j in range(n):
+            if clamped[j]:
+                s -= H[i, j] * yp[j]
+        rhs[i] = s
+    if not _free_solve(H, clamped, rhs, yp, Hf, Lf, col):
+        return k0, False
+    for i in range(n):
+        if yp[i] < lo[i] or yp[i] > hi[i]:
+            return k0, False
+    k1 = _kkt(H, g, lo, hi, yp)
+    if k1 <= k0:
+        for i in range(n):
+            y[i] = yp[i]
+        _mark_clamped(H, g, lo, hi, y, clamped)
+        return k1, True
+    return k0, False
+
+
+@njit(cache=True)
+def free_gain(H, Qux, clamped, K, Hf, Lf, col, rhs):  # pragma: no cover - compiled
+    """``K_f = -H_ff^-1 Qux_f`` on the free controls, ``K_c = 0`` (Tassa 2014)."""
+    n, nx = Qux.shape
+    out = col[n:]
+    for c in range(nx):
+        for i in range(n):
+            rhs[i] = Qux[i, c]
+            out[i] = 0.0
+        if not _free_solve(H, clamped, rhs, out, Hf, Lf, col[:n]):
+            return False
+        for i in range(n):
+            K[i, c] = 0.0 if clamped[i] else -out[i]
+    return True
+
+
+@njit(cache=True)
+def box_scale(H, g, lower, upper, Hs, gs, lo_s, hi_s, D):  # pragma: no cover - compiled
+    """Scale a box QP to ``x = D y``, ``D = diag(H)^-1/2``, objective by ``max(1, |D g|)``.
+
+    Infinite bounds become ``+-1e20 / D`` (ProxSuite wants finite numbers).
+    Returns False if ``diag(H)`` is not positive.
+    """
+    n = g.shape[0]
+    for i in range(n):
+        if not (H[i, i] > 0.0):
+            return False
+        D[i] = 1.0 / np.sqrt(H[i, i])
+    s = 1.0
+    for i in range(n):
+        a = abs(g[i] * D[i])
+        if a > s:
+            s = a
+    for i in range(n):
+        gs[i] = g[i] * D[i] / s
+        for j in range(n):
+            Hs[i, j] = H[i, j] * D[i] * D[j] / s
+        lo = lower[i] if lower[i] > -1e20 else -1e20
+        hi = upper[i] if upper[i] < 1e20 else 1e20
+        lo_s[i] = lo / D[i]
+        hi_s[i] = hi / D[i]
+    return True
+
+
+@njit(cache=True)
+def box_unscale(y, D, lower, upper, lo_s, clamped, x):  # pragma: no cover - compiled
+    """``x = D y`` clipped to the box; clamped entries exactly on their bound."""
+    for i in range(y.shape[0]):
+        if clamped[i]:
+            x[i] = lower[i] if y[i] <= lo_s[i] else upper[i]
+        else:
+            v = D[i] * y[i]
+            if v < lower[i]:
+                v = lower[i]
+            elif v > upper[i]:
+                v = upper[i]
+            x[i] = v

@@ -1,0 +1,240 @@
+"""Closed-loop rollouts of the nominal model and their linearisation.
+
+The controller needs one operation many times: run the deterministic model
+``x_{t+1} = f(x_t, u_t)`` of eq. (1) (no noise) under an affine policy
+``u_t = clip(F_t x_t + r_t, u_min, u_max)`` (eq. (10)), optionally with the
+Jacobians ``Fx[t] = df/dx``, ``Fu[t] = df/du`` at every knot. The iLQG line
+search, the initial rollout of a warm start and the policy cost ``J_pi`` are
+all this operation.
+
+:class:`TrajectoryDynamics` is the stateless-model / preallocated-data pair:
+it holds one Pinocchio ``Data`` and the views it needs, and writes into
+arrays the caller owns. For a :class:`~evtele.robot.RobotModel` with the
+semi-implicit Euler integrator it calls Pinocchio directly (``aba`` or
+``computeABADerivatives``, whose outputs are read in place through views
+taken once) and does the integration and the policy in one compiled kernel
+per knot. Any other model with ``step(x, u)`` and ``step_derivatives(x, u)``
+(the RK4 integrator, a linear test system) goes through a plain loop over
+those methods: correct, slower.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from typing import Any, Protocol
+
+import numpy as np
+import pinocchio as pin
+
+from evtele.control import _kernels as kern
+
+__all__ = ["DynamicsModel", "TrajectoryDynamics", "trajectory_dynamics"]
+
+
+class DynamicsModel(Protocol):
+    """What the controller needs from a robot (see ``docs/CONTRACTS.md``)."""
+
+    nx: int
+    nu: int
+    ts_s: float
+
+    @property
+    def u_min(self) -> np.ndarray: ...
+
+    @property
+    def u_max(self) -> np.ndarray: ...
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
+
+    def step_derivatives(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def _is_fast_pin_euler(robot: Any) -> bool:
+    return (
+        getattr(robot, "integrator", None) == "euler"
+        and isinstance(getattr(robot, "model", None), pin.Model)
+        and getattr(robot, "nq", -1) == getattr(robot, "nv", -2)
+    )
+
+
+class TrajectoryDynamics:
+    """Rollout and linearisation workspace for one robot (not thread-safe: one per thread).
+
+    ``rollout`` and ``linearize`` write into caller-owned arrays; nothing is
+    allocated per knot.
+    """
+
+    def __init__(self, robot: DynamicsModel) -> None:
+        self.robot = robot
+        self.nx = int(robot.nx)
+        self.nu = int(robot.nu)
+        self.dt = float(robot.ts_s)
+        lo = np.asarray(robot.u_min, dtype=float)
+        hi = np.asarray(robot.u_max, dtype=float)
+        self.lohi = np.ascontiguousarray(np.stack([lo, hi]))
+        self.has_limits = bool(np.any(np.isfinite(self.lohi)))
+        self.fast = _is_fast_pin_euler(robot)
+        if self.fast:
+            self._model = robot.model  # type: ignore[attr-defined]
+            self._data = self._model.createData()
+            # Views on the Data's own buffers: they stay valid and are
+            # refreshed in place by every aba / computeABADerivatives call.
+            self._ddq = self._data.ddq
+            self._da_dq = self._data.ddq_dq
+            self._da_dv = self._data.ddq_dv
+            self._minv = self._data.Minv
+            self.nq = int(robot.nq)  # type: ignore[attr-defined]
+        self._view_cache: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+        self._scratch: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    # -------------------------------------------------------------- helpers
+    def _views(
+        self, xs: np.ndarray, us: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Per-knot views ``q_t, v_t, u_t`` of ``xs``, ``us``, built once per buffer.
+
+        Slicing ``xs[t, :nq]`` inside the loop would cost a view object per knot;
+        the lists are cached by buffer address (a view on the first rows of a
+        cached buffer reuses its lists). The cache keeps the buffers alive, so an
+        address cannot be reused by another array while it is cached.
+        """
+        T = us.shape[0]
+        key = (
+            xs.__array_interface__["data"][0],
+            us.__array_interface__["data"][0],
+            xs.strides,
+            us.strides,
+        )
+        entry = self._view_cache.get(key)
+        if entry is None or len(entry[2]) < T:
+            nq = self.nq
+            qv = [xs[t, :nq] for t in range(T)]
+            vv = [xs[t, nq:] for t in range(T)]
+            uv = [us[t] for t in range(T)]
+            if len(self._view_cache) >= 8:
+                self._view_cache.clear()
+            entry = (qv, vv, uv, xs, us)
+            self._view_cache[key] = entry
+        return entry[0], entry[1], entry[2]
+
+    def scratch(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Reusable buffers ``xs [T+1, nx]``, ``us [T, nu]``, ``F [T, nu, nx]``, ``r [T, nu]``.
+
+        Views on arrays that grow when a longer horizon is asked for; valid
+        until the next call. For :func:`~evtele.control.policies.policy_cost`.
+        """
+        if self._scratch is None or self._scratch[1].shape[0] < T:
+            cap = max(T, 1)
+            self._scratch = (
+                np.zeros((cap + 1, self.nx)),
+                np.zeros((cap, self.nu)),
+                np.zeros((cap, self.nu, self.nx)),
+                np.zeros((cap, self.nu)),
+            )
+        xs, us, F, r = self._scratch
+        return xs[: T + 1], us[:T], F[:T], r[:T]
+
+    # -------------------------------------------------------------- rollout
+    def rollout(
+        self,
+        x0: np.ndarray,
+        F: np.ndarray,
+        r: np.ndarray,
+        xs: np.ndarray,
+        us: np.ndarray,
+        Fx: np.ndarray | None = None,
+        Fu: np.ndarray | None = None,
+    ) -> bool:
+        """Closed-loop rollout ``u_t = clip(F[t] x_t + r[t])``, ``x_{t+1} = f(x_t, u_t)``.
+
+        ``x0 [nx]``; ``F [T, nu, nx]``, ``r [T, nu]``; outputs ``xs [T+1, nx]``,
+        ``us [T, nu]`` and, if given, ``Fx [T, nx, nx]``, ``Fu [T, nx, nu]`` (the
+        Jacobians at ``(xs[t], us[t])``). All arrays C-contiguous float64.
+        Returns False if the trajectory left the finite numbers (diverged).
+        """
+        T = us.shape[0]
+        xs[0] = x0
+        clip = self.has_limits
+        if T == 0:
+            return bool(np.all(np.isfinite(xs[0])))
+        if not self.fast:
+            return self._rollout_generic(F, r, xs, us, Fx, Fu)
+        kern.affine_input(0, xs, us, F, r, self.lohi, clip)
+        qv, vv, uv = self._views(xs, us)
+        m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
+        ddq = self._ddq
+        if Fx is None or Fu is None:
+            aba, post = pin.aba, kern.euler_post
+            for t in range(T):
+                aba(m, d, qv[t], vv[t], uv[t])
+                post(t, xs, us, F, r, lohi, dt, clip, ddq)
+        else:
+            cad, post_jac = pin.computeABADerivatives, kern.euler_post_jac
+            dq, dv, minv = self._da_dq, self._da_dv, self._minv
+            for t in range(T):
+                cad(m, d, qv[t], vv[t], uv[t])
+                post_jac(t, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu)
+        return bool(np.all(np.isfinite(xs[T])))
+
+    def _rollout_generic(
+        self,
+        F: np.ndarray,
+        r: np.ndarray,
+        xs: np.ndarray,
+        us: np.ndarray,
+        Fx: np.ndarray | None,
+        Fu: np.ndarray | None,
+    ) -> bool:
+        robot, lo, hi = self.robot, self.lohi[0], self.lohi[1]
+        with np.errstate(all="ignore"):
+            for t in range(us.shape[0]):
+                u = F[t] @ xs[t] + r[t]
+                if self.has_limits:
+                    u = np.minimum(np.maximum(u, lo), hi)
+                us[t] = u
+                if Fx is None or Fu is None:
+                    xs[t + 1] = robot.step(xs[t], us[t])
+                else:
+                    xs[t + 1], Fx[t], Fu[t] = robot.step_derivatives(xs[t], us[t])
+                if not np.all(np.isfinite(xs[t + 1])):
+                    xs[t + 1 :] = np.nan
+                    return False
+        return True
+
+    def linearize(self, xs: np.ndarray, us: np.ndarray, Fx: np.ndarray, Fu: np.ndarray) -> None:
+        """Jacobians ``Fx [T, nx, nx]``, ``Fu [T, nx, nu]`` along ``xs [T+1, nx]``, ``us [T, nu]``.
+
+        Equal to :meth:`RobotModel.step_derivatives` at every knot, without its
+        per-call allocations.
+        """
+        T = us.shape[0]
+        if not self.fast:
+            for t in range(T):
+                _, Fx[t], Fu[t] = self.robot.step_derivatives(xs[t], us[t])
+            return
+        qv, vv, uv = self._views(xs, us)
+        m, d, dt = self._model, self._data, self.dt
+        cad, jac = pin.computeABADerivatives, kern.euler_jacobians
+        dq, dv, minv = self._da_dq, self._da_dv, self._minv
+        for t in range(T):
+            cad(m, d, qv[t], vv[t], uv[t])
+            jac(t, dt, dq, dv, minv, Fx, Fu)
+
+
+_local = threading.local()
+
+
+def trajectory_dynamics(robot: DynamicsModel) -> TrajectoryDynamics:
+    """A :class:`TrajectoryDynamics` for ``robot``, cached per thread and per robot."""
+    cache = getattr(_local, "cache", None)
+    if cache is None:
+        cache = weakref.WeakKeyDictionary()
+        _local.cache = cache
+    td = cache.get(robot)
+    if td is None:
+        td = TrajectoryDynamics(robot)
+        cache[robot] = td
+    return td

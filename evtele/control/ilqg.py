@@ -1,0 +1,483 @@
+"""iLQG / DDP with torque limits: the paper's control design C (eqs. (4), (6), (9), (10)).
+
+Algorithm (Tassa, Erez, Todorov 2012; control limits as in Tassa, Mansard,
+Todorov 2014), on the deterministic nominal model ``x_{t+1} = f(x_t, u_t)``:
+
+1. **Rollout** of an initial policy (cold: ``u = 0`` or given inputs; warm: a
+   previous :class:`AffinePolicy`, shifted to the new start step, run in
+   closed loop from the new start state).
+2. **Derivatives**: cost gradients/Hessians vectorised over the horizon;
+   dynamics Jacobians ``Fx, Fu`` from Pinocchio's analytic ABA derivatives.
+   By default (``fuse_jacobians=True``) these are computed inside the rollout
+   that produced the trajectory, which saves a second pass over Pinocchio;
+   their time is then counted in the *forward* phase.
+3. **Backward pass** (compiled, :mod:`evtele.control._kernels`): the Riccati
+   recursion on ``Q`` with Levenberg-Marquardt regularisation
+   ``Quu + mu I``. At a knot where ``u_bar + k`` leaves the torque box, the
+   box QP of that knot is solved by ProxSuite (:class:`~evtele.control.boxqp.BoxQP`)
+   and the gain is built on the free controls only.
+4. **Line search** over ``alpha in settings.alphas`` (1, 1/2, ..., 2^-10):
+   ``u = clip(u_bar + alpha k + K (x - x_bar))``; a step is accepted when the
+   actual cost reduction is at least ``accept_ratio`` times the expected one,
+   ``-(alpha dV1 + alpha^2 dV2)``.
+
+Regularisation schedule (documented in :class:`ILQGSettings`): ``mu`` starts
+at ``reg_init``; it is multiplied by ``reg_increase`` (and raised to at least
+``reg_min``) when ``Quu + mu I`` is not positive definite, when no step size
+is accepted, or when the accepted step is small (``alpha <= alpha_small``);
+it is divided by ``reg_decrease`` after a step with ``alpha >= alpha_large``
+and set to 0 once it falls below ``reg_min`` (pure Newton near the optimum).
+Above ``reg_max`` the solver stops with ``converged=False``.
+
+Stopping: ``reason="gradient"`` when ``max_t max_i |k_ti| / (1 + |u_bar_ti|)``
+is below ``tol_grad`` at a backward pass; ``"cost_change"`` when an accepted
+step changes the cost by less than ``tol_cost_rel`` relative; otherwise
+``"max_iterations"`` (the paper: 20). ``iterations`` counts backward pass +
+line search rounds. The returned policy's gains always come from one more,
+unregularised backward pass at the returned nominal trajectory.
+
+Costs are the paper's (no 1/2, no ``ts_s`` scaling): see :mod:`evtele.control.costs`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evtele.control import _kernels as kern
+from evtele.control.boxqp import BoxQP
+from evtele.control.costs import Cost, StageDerivatives
+from evtele.control.dynamics import DynamicsModel, TrajectoryDynamics
+from evtele.control.policies import AffinePolicy, Policy
+from evtele.errors import ConfigError, DimensionError, SolverError
+
+__all__ = ["ILQGSettings", "ILQGTimings", "ILQGResult", "ILQGSolver"]
+
+_DEFAULT_ALPHAS = tuple(2.0 ** -np.arange(11))
+
+
+@dataclass(frozen=True)
+class ILQGSettings:
+    """Settings of :class:`ILQGSolver` (defaults in brackets).
+
+    - ``max_iterations`` [20, the paper's]: backward + line-search rounds.
+    - ``tol_grad`` [1e-9]: stop when ``max |k| / (1 + |u_bar|)`` is below it.
+    - ``tol_cost_rel`` [1e-12]: stop when an accepted step changes the cost by
+      less than this fraction of it.
+    - ``reg_init`` [1e-6], ``reg_min`` [1e-8], ``reg_max`` [1e10],
+      ``reg_increase`` [10], ``reg_decrease`` [10]: the Levenberg-Marquardt
+      schedule of ``mu`` in ``Quu + mu I`` (see the module docstring).
+    - ``reg_state`` [1e-9]: constant added to the diagonal of every ``Vxx[t]``
+      during the iterations (state regularisation). With cheap control the
+      value function is nearly flat in some state directions, and the
+      Gauss-Newton model (no second derivatives of the dynamics) then
+      over-steps there; this damping takes the paper's arm from 27 to 13
+      iterations. It does not move the solution (``Qu``, hence the stopping
+      test, does not depend on ``Vxx``) and is not used for the returned gains.
+    - ``alpha_large`` [0.5], ``alpha_small`` [0.01]: accepted step sizes at or
+      above / at or below which ``mu`` is decreased / increased.
+    - ``alphas``: line-search step sizes, tried in order [1, 1/2, ..., 2^-10].
+    - ``accept_ratio`` [0.1]: minimum ratio of actual to expected reduction.
+    - ``fuse_jacobians`` [True]: compute the dynamics Jacobians during the
+      rollouts (counted as forward time) instead of in a separate pass.
+    - ``qp_eps_abs`` [1e-12], ``qp_max_iter`` [1000]: ProxSuite tolerances.
+    """
+
+    max_iterations: int = 20
+    tol_grad: float = 1e-9
+    tol_cost_rel: float = 1e-12
+    reg_init: float = 1e-6
+    reg_min: float = 1e-8
+    reg_max: float = 1e10
+    reg_increase: float = 10.0
+    reg_decrease: float = 10.0
+    reg_state: float = 1e-9
+    alpha_large: float = 0.5
+    alpha_small: float = 0.01
+    alphas: tuple[float, ...] = _DEFAULT_ALPHAS
+    accept_ratio: float = 0.1
+    fuse_jacobians: bool = True
+    qp_eps_abs: float = 1e-12
+    qp_max_iter: int = 1000
+
+    def __post_init__(self) -> None:
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 0:
+            raise ConfigError(f"max_iterations={self.max_iterations!r} must be an integer >= 0")
+        for name in ("tol_grad", "tol_cost_rel", "reg_init", "reg_min", "reg_state",
+                     "accept_ratio", "qp_eps_abs"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name}={v!r} must be a finite number >= 0")
+        if not (self.reg_max > 0):
+            raise ConfigError(f"reg_max={self.reg_max!r} must be > 0")
+        for name in ("reg_increase", "reg_decrease"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 1):
+                raise ConfigError(f"{name}={v!r} must be a finite factor > 1")
+        a = np.asarray(self.alphas, dtype=float)
+        if a.ndim != 1 or a.size == 0 or np.any(a <= 0) or np.any(a > 1):
+            raise ConfigError(f"alphas={self.alphas!r} must be a non-empty sequence in (0, 1]")
+
+
+@dataclass(frozen=True)
+class ILQGTimings:
+    """Wall time per phase of one solve, seconds (``time.perf_counter``).
+
+    ``forward_s`` includes the dynamics Jacobians when they are fused into the
+    rollouts (the default); ``derivatives_s`` then holds the cost derivatives
+    only. ``qp_s`` is the time in box QPs (a part of ``backward_s``).
+    """
+
+    derivatives_s: float
+    backward_s: float
+    forward_s: float
+    qp_s: float
+    total_s: float
+
+
+@dataclass(frozen=True)
+class ILQGResult:
+    """Outcome of :meth:`ILQGSolver.solve`.
+
+    ``policy``: the affine policy (10), ``F = K``, ``r = u_bar - K x_bar``,
+    starting at ``k0`` with horizon ``M = T``; ``xs [T+1, nx]``, ``us [T, nu]``:
+    the nominal trajectory it reproduces; ``cost``: ``J`` (9) of that
+    trajectory (equal to ``policy_cost(policy, ...)`` at ``xs[0]``);
+    ``cost_history [iterations+1]``: the cost before the first and after each
+    iteration; ``converged`` and ``reason`` (``"gradient"``, ``"cost_change"``,
+    ``"max_iterations"``, ``"regularisation_limit"``); ``regularisation``: the
+    final ``mu``; ``qp_solves``: box QPs solved; ``timings``.
+    """
+
+    policy: AffinePolicy
+    xs: np.ndarray
+    us: np.ndarray
+    cost: float
+    cost_history: np.ndarray
+    iterations: int
+    converged: bool
+    reason: str
+    regularisation: float
+    qp_solves: int
+    timings: ILQGTimings
+    k0: int = 0
+
+    @property
+    def horizon(self) -> int:
+        return int(self.us.shape[0])
+
+
+@dataclass
+class _Workspace:
+    """Preallocated buffers for horizons up to ``capacity`` (Crocoddyl-style data)."""
+
+    capacity: int
+    nx: int
+    nu: int
+    xs: list[np.ndarray] = field(default_factory=list)  # [2] x [cap+1, nx]: nominal, trial
+    us: list[np.ndarray] = field(default_factory=list)
+    Fx: list[np.ndarray] = field(default_factory=list)
+    Fu: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        c, nx, nu = self.capacity, self.nx, self.nu
+        self.xs = [np.zeros((c + 1, nx)), np.zeros((c + 1, nx))]
+        self.us = [np.zeros((c, nu)), np.zeros((c, nu))]
+        self.Fx = [np.zeros((c, nx, nx)), np.zeros((c, nx, nx))]
+        self.Fu = [np.zeros((c, nx, nu)), np.zeros((c, nx, nu))]
+        self.F0 = np.zeros((c, nu, nx))
+        self.r = np.zeros((c, nu))
+        self.k = np.zeros((c, nu))
+        self.K = np.zeros((c, nu, nx))
+        self.Vx = np.zeros((c + 1, nx))
+        self.Vxx = np.zeros((c + 1, nx, nx))
+        self.derivs = StageDerivatives.zeros(c, nx, nu)
+        self.Qx = np.zeros(nx)
+        self.Qu = np.zeros(nu)
+        self.Qxx = np.zeros((nx, nx))
+        self.Quu = np.zeros((nu, nu))
+        self.Qux = np.zeros((nu, nx))
+        self.Hreg = np.zeros((nu, nu))
+        self.L = np.zeros((nu, nu))
+        self.VA = np.zeros((nx, nx))
+        self.VB = np.zeros((nx, nu))
+        self.col = np.zeros(nu)
+        self.dV = np.zeros(2)
+
+
+class ILQGSolver:
+    """iLQG for a robot (``step``/``step_derivatives`` model) and a :class:`Cost`.
+
+    The solver keeps a workspace sized to the longest horizon seen so far;
+    shorter horizons reuse its first rows, so replanning over a shrinking
+    horizon allocates nothing.
+    """
+
+    def __init__(self, robot: DynamicsModel, cost: Cost, settings: ILQGSettings | None = None) -> None:
+        if getattr(cost, "nx", robot.nx) != robot.nx or getattr(cost, "nu", robot.nu) != robot.nu:
+            raise DimensionError(
+                f"cost is for nx={cost.nx}, nu={cost.nu} but the robot has nx={robot.nx}, "
+                f"nu={robot.nu}"
+            )
+        self.robot = robot
+        self.cost = cost
+        self.settings = settings or ILQGSettings()
+        self.dynamics = TrajectoryDynamics(robot)
+        self.nx, self.nu = int(robot.nx), int(robot.nu)
+        self._ws: _Workspace | None = None
+        self._qp: BoxQP | None = None
+
+    def _workspace(self, T: int) -> _Workspace:
+        if self._ws is None or self._ws.capacity < T:
+            self._ws = _Workspace(T, self.nx, self.nu)
+        return self._ws
+
+    # ---------------------------------------------------------------- solve
+    def solve(
+        self,
+        x0: np.ndarray,
+        horizon: int,
+        k0: int = 0,
+        *,
+        warm_start: Policy | None = None,
+        us_init: np.ndarray | None = None,
+    ) -> ILQGResult:
+        """Minimise (9) from ``x0 [nx]`` at step ``k0`` over ``horizon`` input steps.
+
+        Initial guess: ``warm_start`` (a policy computed at ``k0' <= k0``, run in
+        closed loop from ``x0``; beyond its horizon its last gain is held), else
+        ``us_init [horizon, nu]`` open loop, else zero torques.
+        """
+        t_start = time.perf_counter()
+        st = self.settings
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.nx,):
+            raise DimensionError(f"x0 has shape {x0.shape}; the robot's state is ({self.nx},)")
+        if not np.all(np.isfinite(x0)):
+            raise DimensionError(f"x0={x0.tolist()} must be finite")
+        if int(horizon) != horizon or horizon <= 0:
+            raise DimensionError(f"horizon={horizon!r} must be a positive number of steps")
+        if int(k0) != k0 or k0 < 0:
+            raise DimensionError(f"k0={k0!r} must be a step index >= 0")
+        T, k0 = int(horizon), int(k0)
+        nx, nu = self.nx, self.nu
+        ws = self._workspace(T)
+        td = self.dynamics
+        fuse = st.fuse_jacobians
+
+        # ------------------------------------------------ initial rollout
+        F0, r0 = ws.F0[:T], ws.r[:T]
+        if warm_start is not None:
+            if warm_start.nu != nu:
+                raise DimensionError(f"warm_start has nu={warm_start.nu}, the robot nu={nu}")
+            if warm_start.k0 > k0:
+                raise DimensionError(
+                    f"warm_start was computed at k0={warm_start.k0}, after the start k0={k0}"
+                )
+            warm_start.affine_rows(k0, T, nx, F0, r0)
+        elif us_init is not None:
+            u_i = np.asarray(us_init, dtype=float)
+            if u_i.shape != (T, nu):
+                raise DimensionError(f"us_init has shape {u_i.shape}; expected ({T}, {nu})")
+            F0.fill(0.0)
+            r0[:] = u_i
+        else:
+            F0.fill(0.0)
+            r0.fill(0.0)
+        cur, trial = 0, 1
+        xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
+        t_fw = time.perf_counter()
+        ok = td.rollout(x0, F0, r0, xs, us, ws.Fx[cur][:T] if fuse else None,
+                        ws.Fu[cur][:T] if fuse else None)
+        forward_s = time.perf_counter() - t_fw
+        if not ok:
+            raise SolverError("the initial rollout diverged; give a better initial guess")
+        jac_current = fuse
+        J = self.cost.total(k0, xs, us)
+        if not np.isfinite(J):
+            raise SolverError(f"the initial trajectory has cost {J}; check the cost and x0")
+        history = [J]
+
+        mu = float(st.reg_init)
+        derivatives_s = backward_s = qp_s = 0.0
+        qp_solves = 0
+        iterations = 0
+        reason = "max_iterations"
+        converged = False
+        gains_current = False
+        alphas = np.asarray(st.alphas, dtype=float)
+
+        while True:
+            xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
+            Fx, Fu = ws.Fx[cur][:T], ws.Fu[cur][:T]
+            # -------------------------------------------- derivatives
+            t0 = time.perf_counter()
+            if not jac_current:
+                td.linearize(xs, us, Fx, Fu)
+                jac_current = True
+            d = ws.derivs.head(T)
+            self.cost.derivatives_batch(k0, xs, us, d)
+            derivatives_s += time.perf_counter() - t0
+            # -------------------------------------------- backward pass
+            t0 = time.perf_counter()
+            while True:
+                ok, nqp, tq = self._backward(ws, T, mu, st.reg_state, Fx, Fu, d, us)
+                qp_solves += nqp
+                qp_s += tq
+                if ok:
+                    break
+                mu = max(mu * st.reg_increase, st.reg_min)
+                if mu > st.reg_max:
+                    break
+            backward_s += time.perf_counter() - t0
+            if mu > st.reg_max:
+                reason, converged = "regularisation_limit", False
+                break
+            gains_current = True
+            k, K = ws.k[:T], ws.K[:T]
+            grad = float(np.max(np.abs(k) / (1.0 + np.abs(us)), initial=0.0))
+            if grad < st.tol_grad:
+                reason, converged = "gradient", True
+                break
+            if iterations >= st.max_iterations:
+                reason, converged = "max_iterations", False
+                break
+            dV1, dV2 = float(ws.dV[0]), float(ws.dV[1])
+            # -------------------------------------------- line search
+            t0 = time.perf_counter()
+            accepted = None
+            xs_t, us_t = ws.xs[trial][: T + 1], ws.us[trial][:T]
+            Fx_t = ws.Fx[trial][:T] if fuse else None
+            Fu_t = ws.Fu[trial][:T] if fuse else None
+            r_t = ws.r[:T]
+            for alpha in alphas:
+                kern.affine_offsets(us, xs[:T], K, k, alpha, r_t)
+                if not td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t):
+                    continue
+                J_new = self.cost.total(k0, xs_t, us_t)
+                if not np.isfinite(J_new):
+                    continue
+                expected = -(alpha * dV1 + alpha * alpha * dV2)
+                actual = J - J_new
+                if (expected > 0 and actual >= st.accept_ratio * expected) or (
+                    expected <= 0 and actual > 0
+                ):
+                    accepted = (float(alpha), J_new)
+                    break
+            forward_s += time.perf_counter() - t0
+            iterations += 1
+            if accepted is None:
+                mu = max(mu * st.reg_increase, st.reg_min)
+                history.append(J)
+                if mu > st.reg_max:
+                    reason, converged = "regularisation_limit", False
+                    break
+                continue
+            alpha, J_new = accepted
+            cur, trial = trial, cur
+            jac_current = fuse
+            gains_current = False
+            rel = abs(J - J_new) / max(abs(J), np.finfo(float).tiny)
+            J = J_new
+            history.append(J)
+            if alpha >= st.alpha_large:
+                mu /= st.reg_decrease
+                if mu < st.reg_min:
+                    mu = 0.0
+            elif alpha <= st.alpha_small:
+                mu = max(mu * st.reg_increase, st.reg_min)
+            if rel < st.tol_cost_rel:
+                reason, converged = "cost_change", True
+                break
+
+        xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
+        # The policy's gains: an unregularised backward pass at the returned
+        # nominal (regularisation only if Quu is not positive definite there).
+        t0 = time.perf_counter()
+        Fx, Fu = ws.Fx[cur][:T], ws.Fu[cur][:T]
+        if not (gains_current and jac_current):
+            if not jac_current:
+                td.linearize(xs, us, Fx, Fu)
+            d = ws.derivs.head(T)
+            self.cost.derivatives_batch(k0, xs, us, d)
+        derivatives_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mu_f = 0.0
+        while True:
+            ok, nqp, tq = self._backward(ws, T, mu_f, 0.0, Fx, Fu, ws.derivs.head(T), us)
+            qp_solves += nqp
+            qp_s += tq
+            if ok or mu_f > st.reg_max:
+                break
+            mu_f = max(mu_f * st.reg_increase, st.reg_min)
+        backward_s += time.perf_counter() - t0
+        if not ok:
+            raise SolverError("no positive definite backward pass at the final trajectory")
+        K = ws.K[:T].copy()
+        r = us - np.einsum("tij,tj->ti", K, xs[:T])
+        lo, hi = td.lohi
+        policy = AffinePolicy(k0, K, r, lo, hi)
+        xs_out, us_out = xs.copy(), us.copy()
+        xs_out.setflags(write=False)
+        us_out.setflags(write=False)
+        hist = np.asarray(history)
+        hist.setflags(write=False)
+        total_s = time.perf_counter() - t_start
+        return ILQGResult(
+            policy=policy,
+            xs=xs_out,
+            us=us_out,
+            cost=float(J),
+            cost_history=hist,
+            iterations=iterations,
+            converged=converged,
+            reason=reason,
+            regularisation=float(mu),
+            qp_solves=qp_solves,
+            timings=ILQGTimings(derivatives_s, backward_s, forward_s, qp_s, total_s),
+            k0=k0,
+        )
+
+    # ------------------------------------------------------------ backward
+    def _backward(
+        self, ws: _Workspace, T: int, mu: float, xreg: float, Fx: np.ndarray, Fu: np.ndarray,
+        d: StageDerivatives, us: np.ndarray,
+    ) -> tuple[bool, int, float]:
+        """One Riccati sweep with box QPs where needed. Returns ``(ok, qp_solves, qp_time)``."""
+        lohi = self.dynamics.lohi
+        has_limits = self.dynamics.has_limits
+        ws.Vx[T] = d.vx
+        ws.Vxx[T] = d.vxx
+        ws.dV[:] = 0.0
+        k, K = ws.k[:T], ws.K[:T]
+        Vx, Vxx = ws.Vx[: T + 1], ws.Vxx[: T + 1]
+        t = T - 1
+        nqp, tq = 0, 0.0
+        while t >= 0:
+            code, t = kern.backward_sweep(
+                t, mu, xreg, Fx, Fu, d.lx, d.lu, d.lxx, d.luu, d.lux, Vx, Vxx, k, K, us, lohi,
+                has_limits, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, ws.Hreg, ws.L, ws.VA, ws.VB,
+                ws.col, ws.dV,
+            )
+            if code == kern.SWEEP_DONE:
+                break
+            if code == kern.SWEEP_NOT_PD:
+                return False, nqp, tq
+            t0 = time.perf_counter()
+            if self._qp is None:
+                self._qp = BoxQP(
+                    self.nu, eps_abs=self.settings.qp_eps_abs, max_iter=self.settings.qp_max_iter
+                )
+            qp = self._qp
+            qp._solve_inplace(ws.Hreg, ws.Qu, lohi[0] - us[t], lohi[1] - us[t])
+            k[t] = qp._x
+            qp.free_gain(ws.Hreg, ws.Qux, qp._clamped_buf, K[t])
+            kern.finish_knot(
+                t, k, K, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, Vx, Vxx, ws.dV, xreg
+            )
+            tq += time.perf_counter() - t0
+            nqp += 1
+            t -= 1
+        return True, nqp, tq
