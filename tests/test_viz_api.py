@@ -79,3 +79,15 @@ def test_summary_gives_robot_and_thresholds(tmp_path: Path) -> None:
     (d / "summary.json").write_text(json.dumps({"robot": "ur5"}))
     with pytest.raises(EpisodeFileError, match="nx=4 but robot 'ur5' has nx=12"):
         write_replay_html(d, tmp_path / "r.html")
+
+
+def test_robot_without_visual_geometry_is_refused(tmp_path: Path) -> None:
+    from evtele.robot import RobotModel, load_robot
+    from evtele.viz import VizError, write_replay_html
+
+    arm = load_robot("two_link_arm")
+    bare = RobotModel(name="bare_arm", model=arm.model, visual_model=None, ee_frame="ee")
+    d = write_synthetic_episode(tmp_path / "ep", n_steps=20, replan_every=10)
+    with pytest.raises(VizError, match="'bare_arm' has no visual geometry"):
+        write_replay_html(d, tmp_path / "r.html", robot=bare)
+    assert not (tmp_path / "r.html").exists()
