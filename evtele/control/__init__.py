@@ -3,8 +3,11 @@
 Public names are re-exported here; see each module for the maths.
 """
 
+from evtele.control.boxqp import BoxQP, BoxQPResult, kkt_residual
+from evtele.control.controller import Controller, ILQGController, LQRController
 from evtele.control.costs import Cost, QuadraticCost, StageDerivatives, paper_arm_cost
 from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings
+from evtele.control.lqr import dare_gain, linearize_at
 from evtele.control.policies import (
     AffinePolicy,
     LQRPolicy,
@@ -31,4 +34,12 @@ __all__ = [
     "ILQGSolver",
     "ILQGResult",
     "ILQGTimings",
+    "Controller",
+    "ILQGController",
+    "LQRController",
+    "dare_gain",
+    "linearize_at",
+    "BoxQP",
+    "BoxQPResult",
+    "kkt_residual",
 ]

@@ -63,10 +63,10 @@ class ILQGSettings:
     """Settings of :class:`ILQGSolver` (defaults in brackets).
 
     - ``max_iterations`` [20, the paper's]: backward + line-search rounds.
-    - ``tol_grad`` [1e-9]: stop when ``max |k| / (1 + |u_bar|)`` is below it.
-    - ``tol_cost_rel`` [1e-12]: stop when an accepted step changes the cost by
+    - ``tol_grad`` [1e-8]: stop when ``max |k| / (1 + |u_bar|)`` is below it.
+    - ``tol_cost_rel`` [1e-9]: stop when an accepted step changes the cost by
       less than this fraction of it.
-    - ``reg_init`` [1e-6], ``reg_min`` [1e-8], ``reg_max`` [1e10],
+    - ``reg_init`` [0], ``reg_min`` [1e-8], ``reg_max`` [1e10],
       ``reg_increase`` [10], ``reg_decrease`` [10]: the Levenberg-Marquardt
       schedule of ``mu`` in ``Quu + mu I`` (see the module docstring).
     - ``reg_state`` [1e-9]: constant added to the diagonal of every ``Vxx[t]``
@@ -86,9 +86,9 @@ class ILQGSettings:
     """
 
     max_iterations: int = 20
-    tol_grad: float = 1e-9
-    tol_cost_rel: float = 1e-12
-    reg_init: float = 1e-6
+    tol_grad: float = 1e-8
+    tol_cost_rel: float = 1e-9
+    reg_init: float = 0.0
     reg_min: float = 1e-8
     reg_max: float = 1e10
     reg_increase: float = 10.0
