@@ -5,19 +5,19 @@ is the robot's estimate and ``p2`` the operator's prediction. For the KL
 divergence (13) that is ``KL(p1 || p2)``: the information lost when ``p2`` is
 used in place of ``p1``.
 
-All computations go through Cholesky factors and log-determinants; no
+All computations go through Cholesky factors and log-determinants (compiled
+kernels in :mod:`evtele._linalg`); no
 explicit inverse or determinant ratio is ever formed, so the result stays
 finite and accurate for covariances with condition numbers around 1e10.
 """
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
+from evtele._linalg import kl_gaussian_kernel, mahalanobis_sq_kernel
 from evtele.errors import DimensionError, EvteleError
 from evtele.estimation.belief import Gaussian
 
@@ -49,40 +49,32 @@ class Divergence(ABC):
         """The divergence of ``N(mu1, S1)`` from ``N(mu2, S2)``."""
 
 
-def _cholesky(S: np.ndarray, which: str) -> np.ndarray:
-    try:
-        return np.linalg.cholesky(S)
-    except np.linalg.LinAlgError as err:
-        raise EvteleError(
-            f"covariance {which} is not positive definite; the KL divergence needs PD covariances"
-        ) from err
+def _status_error(status: int) -> EvteleError:
+    which = "S2 (the prediction)" if status == 1 else "S1 (the estimate)"
+    return EvteleError(
+        f"covariance {which} is not positive definite; the divergence needs PD covariances"
+    )
 
 
 def kl_gaussian(mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
     """Eq. (13): ``KL(N(mu1, S1) || N(mu2, S2))``
 
-    ``= 1/2 [tr(S2^-1 S1) + (mu2-mu1)' S2^-1 (mu2-mu1) - n - log(det S1 / det S2)]``.
+    ``= 1/2 [tr(S2^-1 S1) + (mu2-mu1)' S2^-1 (mu2-mu1) - n - log(det S1 / det S2)]``,
+
+    evaluated as ``1/2 [||L2^-1 L1||_F^2 + ||L2^-1 (mu2-mu1)||^2 - n
+    - 2 sum(log diag L1 - log diag L2)]`` with the Cholesky factors ``L1``,
+    ``L2``. A prediction covariance ``S2`` that is not positive definite is an
+    error; an estimate covariance ``S1`` that is only semidefinite gives +inf.
     """
-    n = mu1.shape[0]
-    L2 = _cholesky(S2, "S2 (the prediction)")
-    try:
-        L1 = np.linalg.cholesky(S1)
-        # tr(S2^-1 S1) = ||L2^-1 L1||_F^2, exact to rounding when S1 == S2
-        M = solve_triangular(L2, L1, lower=True, check_finite=False)
-        trace = float(np.sum(M * M))
-        logdet1 = 2.0 * float(np.sum(np.log(np.diag(L1))))
-    except np.linalg.LinAlgError:
-        # S1 only semidefinite: fall back to a trace through S1 itself
-        A = solve_triangular(L2, S1, lower=True, check_finite=False)
-        trace = float(np.trace(solve_triangular(L2, A.T, lower=True, check_finite=False)))
-        sign, logdet1 = np.linalg.slogdet(S1)
-        if sign <= 0:
-            return math.inf
-    logdet2 = 2.0 * float(np.sum(np.log(np.diag(L2))))
-    z = solve_triangular(L2, mu2 - mu1, lower=True, check_finite=False)
-    maha = float(z @ z)
-    kl = 0.5 * (trace + maha - n - (logdet1 - logdet2))
-    return max(kl, 0.0)
+    kl, status = kl_gaussian_kernel(
+        np.ascontiguousarray(mu1, dtype=float),
+        np.ascontiguousarray(S1, dtype=float),
+        np.ascontiguousarray(mu2, dtype=float),
+        np.ascontiguousarray(S2, dtype=float),
+    )
+    if status == 1:
+        raise _status_error(1)
+    return float(kl)
 
 
 class KLDivergence(Divergence):
@@ -110,9 +102,12 @@ class MahalanobisDivergence(Divergence):
     name = "mahalanobis"
 
     def _eval(self, mu1, S1, mu2, S2):
-        L2 = _cholesky(S2, "S2 (the prediction)")
-        z = solve_triangular(L2, mu1 - mu2, lower=True, check_finite=False)
-        return float(np.sqrt(z @ z))
+        m2, status = mahalanobis_sq_kernel(
+            np.ascontiguousarray(mu1 - mu2, dtype=float), np.ascontiguousarray(S2, dtype=float)
+        )
+        if status:
+            raise _status_error(1)
+        return float(np.sqrt(m2))
 
 
 DIVERGENCES: dict[str, type[Divergence]] = {

@@ -20,6 +20,7 @@ import numpy as np
 from evtele.estimation.base import Estimator
 from evtele.estimation.belief import Gaussian
 from evtele.nodes.base import NodeCounters
+from evtele.nodes.robot_node import sent_bytes
 from evtele.nodes.convert import belief_from_msg_checked, policy_from_wire, policy_msg
 from evtele.triggers import ControlTrigger
 
@@ -88,7 +89,7 @@ class OperatorNode:
         nbytes = 0
         if gamma:
             on_wire = self.endpoint.send(policy_msg(new))
-            nbytes = int(getattr(self.endpoint, "last_send_bytes", 0))
+            nbytes = sent_bytes(self.endpoint)
             self.policy = policy_from_wire(on_wire, self.u_min, self.u_max)
             J_exec = float(self.controller.cost_of(self.policy, k, x))
             # The operator adopts what it sent, so pi_k is the decoded policy.
@@ -98,7 +99,8 @@ class OperatorNode:
         else:
             J_exec = float(J_old)  # type: ignore[arg-type]
             d_after = d
-        iters = int(getattr(self.controller, "last_iterations", 0))
+        last = getattr(self.controller, "last_result", None)
+        iters = int(getattr(last, "iterations", 0)) if last is not None else 0
         return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters)
 
     def input_for_predictor(self, k: int) -> np.ndarray:

@@ -28,9 +28,15 @@ from evtele.nodes.base import NodeCounters
 from evtele.nodes.convert import belief_from_msg, estimate_msg, policy_from_msg
 from evtele.triggers import EstimationTrigger
 
-__all__ = ["RobotNode", "ControlLaw"]
+__all__ = ["RobotNode", "ControlLaw", "sent_bytes"]
 
 ControlLaw = Literal["predicted", "estimated"]
+
+
+def sent_bytes(endpoint) -> int:
+    """Size on the wire of the endpoint's last message (0 if it keeps no record)."""
+    rec = getattr(endpoint, "last_sent", None)
+    return 0 if rec is None else int(rec.payload_bytes)
 
 
 class RobotNode:
@@ -80,7 +86,7 @@ class RobotNode:
         self.last_msg_bytes = 0
         if gamma:
             on_wire = self.endpoint.send(estimate_msg(self.p_hat))
-            self.last_msg_bytes = int(getattr(self.endpoint, "last_send_bytes", 0))
+            self.last_msg_bytes = sent_bytes(self.endpoint)
             decoded = belief_from_msg(on_wire, self.p_hat.n)
             self.p_hat = decoded
             self.p_check = decoded

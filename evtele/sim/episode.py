@@ -233,10 +233,7 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches:
     }
     tstats: dict[str, Any] = {}
     if hasattr(setup.transport, "stats"):
-        try:
-            tstats = dict(setup.transport.stats(duration_s=K * setup.ts_s))
-        except TypeError:
-            tstats = dict(setup.transport.stats())
+        tstats = dict(setup.transport.stats(episode_duration_s=K * setup.ts_s))
     s.update(tstats)
     node_rej = setup.robot.counters.n_rejected + setup.operator.counters.n_rejected
     s["rejected"] = int(tstats.get("rejected", 0)) + node_rej
@@ -293,10 +290,11 @@ def build_setup(
     estimator = ExtendedKalmanFilter(robot, meas, Q_robot, R)
     predictor_r = ExtendedKalmanFilter(robot, None, Q_pred)
     predictor_o = ExtendedKalmanFilter(robot, None, Q_pred)
-    cost = QuadraticCost.reach(
-        x_goal=x_goal,
-        control_weight=np.asarray(task.control_weight),
-        terminal_weights=np.asarray(task.terminal_weights),
+    cost = QuadraticCost(
+        Q=np.zeros(nx),
+        R=np.asarray(task.control_weight),
+        Qf=np.asarray(task.terminal_weights),
+        x_ref=x_goal,
     )
     settings = ILQGSettings(**_solver_settings(task.solver))
     controller = ILQGController(robot, cost, k_end=K, settings=settings)
@@ -332,7 +330,7 @@ def build_setup(
         replan_every=task.replan_every,
         x_goal=x_goal,
         stage_cost=lambda k, x, u: cost.stage(k, x, u),
-        terminal_cost=cost.terminal,
+        terminal_cost=lambda x: cost.terminal(K, x),
         ts_s=task.ts_s,
         delta_est=task.delta_est,
         delta_ctrl=task.delta_ctrl,
@@ -348,8 +346,17 @@ def build_setup(
     )
 
 
+# task-file [solver] key -> ILQGSettings field
+_SOLVER_KEYS = {
+    "max_iters": "max_iterations",
+    "tol_rel_cost": "tol_cost_rel",
+    "tol_grad": "tol_grad",
+    "reg_init": "reg_init",
+}
+
+
 def _solver_settings(d: dict) -> dict:
-    return dict(d)
+    return {_SOLVER_KEYS[k]: v for k, v in d.items()}
 
 
 def run_episode(
@@ -362,7 +369,11 @@ def run_episode(
     on_step: StepCallback | None = None,
 ) -> EpisodeResult:
     """Build and run one episode of ``task``; write it to ``out_dir`` if given."""
-    setup = build_setup(task, seed, transport=transport, transport_options=transport_options)
+    opts = dict(transport_options or {})
+    if transport == "can" and out_dir is not None:
+        opts.setdefault("log_path", Path(out_dir) / "can.log")
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+    setup = build_setup(task, seed, transport=transport, transport_options=opts)
     try:
         res = run_closed_loop(setup, on_step=on_step)
         res.summary["versions"] = package_versions()
