@@ -96,3 +96,93 @@ def mahalanobis_sq_kernel(d, S) -> tuple[float, int]:
     for i in range(n):
         s += res[i] * res[i]
     return s, 0
+
+
+@njit(cache=True)
+def euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu) -> None:
+    """``Fx [nx,nx]``, ``Fu [nx,nu]`` of semi-implicit Euler from ABA derivatives.
+
+    ``v+ = v + dt a``, ``q+ = q + dt v+``: velocity rows
+    ``[dt da_dq, I + dt da_dv | dt M^-1]``; position rows ``dt`` times those plus ``[I, 0 | 0]``.
+    """
+    nv = minv.shape[0]
+    nq = Fx.shape[1] - nv
+    for i in range(nv):
+        for j in range(nq):
+            Fx[nq + i, j] = dt * da_dq[i, j]
+        for j in range(nv):
+            Fx[nq + i, nq + j] = dt * da_dv[i, j]
+        Fx[nq + i, nq + i] += 1.0
+        for j in range(nv):
+            Fu[nq + i, j] = dt * minv[i, j]
+    for i in range(nq):
+        for j in range(nq + nv):
+            Fx[i, j] = dt * Fx[nq + i, j]
+        Fx[i, i] += 1.0
+        for j in range(nv):
+            Fu[i, j] = dt * Fu[nq + i, j]
+
+
+@njit(cache=True)
+def propagate_cov(Fx, P, Q, out) -> None:
+    """``out = Fx P Fx' + Q``, exactly symmetric."""
+    n = P.shape[0]
+    T = Fx @ P
+    for i in range(n):
+        for j in range(i + 1):
+            s = Q[i, j]
+            for k in range(n):
+                s += T[i, k] * Fx[j, k]
+            out[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            out[i, j] = out[j, i]
+
+
+@njit(cache=True)
+def joseph_update_kernel(mean, P, innov, H, R, mean_out, P_out) -> bool:
+    """Kalman measurement update in Joseph form; False if ``H P H' + R`` is not PD.
+
+    ``K = P H' S^-1`` through the Cholesky factor of ``S``;
+    ``P+ = (I - K H) P (I - K H)' + K R K'``, exactly symmetric.
+    """
+    n = P.shape[0]
+    m = H.shape[0]
+    PHt = P @ H.T
+    S = H @ PHt + R
+    for i in range(m):
+        for j in range(i):
+            a = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = a
+            S[j, i] = a
+    L = np.empty((m, m))
+    if not cholesky_lower(S, L):
+        return False
+    # K' = S^-1 (P H')' : solve L L' K' = PHt' column by column
+    Kt = np.empty((m, n))
+    y = np.empty(m)
+    for c in range(n):
+        for i in range(m):
+            s = PHt[c, i]
+            for k in range(i):
+                s -= L[i, k] * y[k]
+            y[i] = s / L[i, i]
+        for i in range(m - 1, -1, -1):
+            s = y[i]
+            for k in range(i + 1, m):
+                s -= L[k, i] * Kt[k, c]
+            Kt[i, c] = s / L[i, i]
+    K = Kt.T.copy()
+    for i in range(n):
+        s = mean[i]
+        for j in range(m):
+            s += K[i, j] * innov[j]
+        mean_out[i] = s
+    A = -K @ H
+    for i in range(n):
+        A[i, i] += 1.0
+    M = A @ P @ A.T + K @ R @ K.T
+    for i in range(n):
+        for j in range(n):
+            P_out[i, j] = 0.5 * (M[i, j] + M[j, i])
+    return True

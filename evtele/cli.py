@@ -106,7 +106,7 @@ def cmd_run(args) -> int:
         robot = task.load_robot()
         import numpy as np
 
-        viewer = LiveViewer(robot, np.asarray(task.x_goal))
+        viewer = LiveViewer(robot, np.asarray(task.x_goal), realtime=True)
         print(f"meshcat viewer at {viewer.url}", file=sys.stderr)
 
         def on_step(k, x_true, p_hat, p_check, est_sent, ctrl_sent):

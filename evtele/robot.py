@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
+from evtele._linalg import euler_step_jacobians
 from evtele.errors import DimensionError, RobotLoadError, UnsupportedRobotError
 
 __all__ = [
@@ -244,19 +245,15 @@ class RobotModel:
         nq, nv, dt = self.nq, self.nv, self.ts_s
         if self.integrator == "euler":
             q, v = x[:nq], x[nq:]
-            da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u)
-            a = self.data.ddq
-            v_next = v + a * dt
-            x_next = np.concatenate([q + v_next * dt, v_next])
+            da_dq, da_dv, minv = pin.computeABADerivatives(self.model, self.data, q, v, u)
+            x_next = np.empty(self.nx)
+            np.multiply(self.data.ddq, dt, out=x_next[nq:])
+            x_next[nq:] += v
+            np.multiply(x_next[nq:], dt, out=x_next[:nq])
+            x_next[:nq] += q
             Fx = np.empty((self.nx, self.nx))
-            Fx[nq:, :nq] = dt * da_dq
-            Fx[nq:, nq:] = dt * da_dv
-            Fx[nq:, nq:] += np.eye(nv)
-            Fx[:nq, :] = dt * Fx[nq:, :]
-            Fx[:nq, :nq] += np.eye(nq)
             Fu = np.empty((self.nx, nv))
-            Fu[nq:] = dt * da_du
-            Fu[:nq] = dt * Fu[nq:]
+            euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu)
             return x_next, Fx, Fu
         I = np.eye(self.nx)
         k1, A1, B1 = self._xdot_derivs(x, u)

@@ -11,6 +11,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from evtele._linalg import joseph_update_kernel
+from evtele.errors import EvteleError
 from evtele.estimation.belief import Gaussian
 
 __all__ = ["Estimator", "joseph_update"]
@@ -55,15 +57,23 @@ def joseph_update(
     positive definite even when the gain is computed inexactly or ``cov`` is tiny.
 
     ``S = H P H' + R`` is factorised by Cholesky; no explicit inverse is formed.
+    (Compiled kernel: :func:`evtele._linalg.joseph_update_kernel`.)
     """
-    PHt = cov @ H.T
-    S = H @ PHt + R
-    S = 0.5 * (S + S.T)
-    c = np.linalg.cholesky(S)
-    # K = P H' S^-1, via two triangular solves on the transposed system
-    Kt = np.linalg.solve(c.T, np.linalg.solve(c, PHt.T))
-    K = Kt.T
-    mean_new = mean + K @ innov
-    IKH = np.eye(cov.shape[0]) - K @ H
-    cov_new = IKH @ cov @ IKH.T + K @ R @ K.T
-    return mean_new, 0.5 * (cov_new + cov_new.T)
+    n = cov.shape[0]
+    mean_new = np.empty(n)
+    cov_new = np.empty((n, n))
+    ok = joseph_update_kernel(
+        np.ascontiguousarray(mean, dtype=float),
+        np.ascontiguousarray(cov, dtype=float),
+        np.ascontiguousarray(innov, dtype=float),
+        np.ascontiguousarray(H, dtype=float),
+        np.ascontiguousarray(R, dtype=float),
+        mean_new,
+        cov_new,
+    )
+    if not ok:
+        raise EvteleError(
+            "innovation covariance H P H' + R is not positive definite; check the "
+            "measurement-noise covariance R (it must be positive definite)"
+        )
+    return mean_new, cov_new

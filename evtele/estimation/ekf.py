@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evtele._linalg import propagate_cov
 from evtele.errors import ConfigError
 from evtele.estimation.base import Estimator, joseph_update
 from evtele.estimation.noise import NoiseSchedule, as_schedule
@@ -37,8 +38,9 @@ class ExtendedKalmanFilter(Estimator):
 
     def _predict(self, mean, cov, u, k):
         x_next, Fx, _ = self.robot.step_derivatives(mean, u)
-        cov_new = Fx @ cov @ Fx.T + self.Q.cov(k)
-        return x_next, 0.5 * (cov_new + cov_new.T)
+        cov_new = np.empty_like(cov)
+        propagate_cov(Fx, np.ascontiguousarray(cov), np.ascontiguousarray(self.Q.cov(k)), cov_new)
+        return x_next, cov_new
 
     def _update(self, mean, cov, y, k):
         if self.measurement is None or self.R is None:
