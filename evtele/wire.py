@@ -161,7 +161,9 @@ class EstimateMsg:
             raise DimensionError(f"mean must have shape [nx], got {mean.shape}")
         _check_dim(mean.shape[0], "nx")
         if cov.shape != (mean.shape[0], mean.shape[0]):
-            raise DimensionError(f"cov must have shape [{mean.shape[0]}, {mean.shape[0]}], got {cov.shape}")
+            raise DimensionError(
+                f"cov must have shape [{mean.shape[0]}, {mean.shape[0]}], got {cov.shape}"
+            )
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "cov", cov)
 
@@ -224,7 +226,11 @@ class PolicyMsg:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, PolicyMsg):
             return NotImplemented
-        return self.k0 == other.k0 and _arrays_equal(self.F, other.F) and _arrays_equal(self.r, other.r)
+        return (
+            self.k0 == other.k0
+            and _arrays_equal(self.F, other.F)
+            and _arrays_equal(self.r, other.r)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -238,7 +244,9 @@ class AckMsg:
 
     def __post_init__(self) -> None:
         if self.acked not in (MsgType.ESTIMATE, MsgType.POLICY):
-            raise WireFormatError(f"only estimates and policies are acknowledged, not {self.acked!r}", reason="type")
+            raise WireFormatError(
+                f"only estimates and policies are acknowledged, not {self.acked!r}", reason="type"
+            )
         object.__setattr__(self, "acked", MsgType(self.acked))
         _check_uint(self.seq, "seq", 0xFFFF)
 
@@ -292,7 +300,9 @@ class Codec:
         """
         if isinstance(msg, AckMsg):
             if seq is not None and seq != msg.seq:
-                raise WireFormatError(f"an ack carries the acked seq {msg.seq}, not {seq}", reason="dims")
+                raise WireFormatError(
+                    f"an ack carries the acked seq {msg.seq}, not {seq}", reason="dims"
+                )
             head = _ACK_HEAD.pack(PROTOCOL_VERSION, int(msg.acked) | 0x80, msg.seq)
             return head + _U32.pack(crc32(head))
         if seq is None:
@@ -349,7 +359,9 @@ class Codec:
         data = bytes(data)
         n = len(data)
         if n < ACK_SIZE:
-            raise WireFormatError(f"{n} bytes is shorter than any message ({ACK_SIZE})", reason="truncated")
+            raise WireFormatError(
+                f"{n} bytes is shorter than any message ({ACK_SIZE})", reason="truncated"
+            )
         if data[0] != PROTOCOL_VERSION:
             raise WireFormatError(
                 f"protocol version {data[0]} is not supported (expected {PROTOCOL_VERSION})",
@@ -358,7 +370,9 @@ class Codec:
         (crc_sent,) = _U32.unpack_from(data, n - CRC_SIZE)
         crc_calc = crc32(memoryview(data)[: n - CRC_SIZE])
         if crc_sent != crc_calc:
-            raise WireFormatError(f"CRC-32 mismatch: sent {crc_sent:#010x}, computed {crc_calc:#010x}", reason="crc")
+            raise WireFormatError(
+                f"CRC-32 mismatch: sent {crc_sent:#010x}, computed {crc_calc:#010x}", reason="crc"
+            )
         try:
             msg_type = MsgType(data[1])
         except ValueError:
@@ -376,10 +390,14 @@ class Codec:
         n = len(data)
         min_size = (HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE) + CRC_SIZE
         if n < min_size:
-            raise WireFormatError(f"{n} bytes is shorter than a {msg_type.name} header", reason="truncated")
+            raise WireFormatError(
+                f"{n} bytes is shorter than a {msg_type.name} header", reason="truncated"
+            )
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
         if flags & ~_FLAG_FLOAT64 or reserved:
-            raise WireFormatError(f"reserved bits set (flags {flags:#04x}, byte 7 {reserved:#04x})", reason="reserved")
+            raise WireFormatError(
+                f"reserved bits set (flags {flags:#04x}, byte 7 {reserved:#04x})", reason="reserved"
+            )
         fmt: FloatFormat = "float64" if flags & _FLAG_FLOAT64 else "float32"
         if nx == 0:
             raise WireFormatError("nx = 0", reason="dims")
@@ -390,16 +408,24 @@ class Codec:
         else:
             (M,) = _U32.unpack_from(data, HEADER_SIZE)
             if nu == 0 or M == 0:
-                raise WireFormatError(f"a policy needs nu >= 1 and M >= 1, got nu={nu}, M={M}", reason="dims")
+                raise WireFormatError(
+                    f"a policy needs nu >= 1 and M >= 1, got nu={nu}, M={M}", reason="dims"
+                )
             expected = policy_size(nx, nu, M, fmt)
         if n != expected:
             reason = "oversized" if n > expected else "truncated"
-            raise WireFormatError(f"{msg_type.name} of these dimensions is {expected} bytes, got {n}", reason=reason)
+            raise WireFormatError(
+                f"{msg_type.name} of these dimensions is {expected} bytes, got {n}", reason=reason
+            )
         offset = HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE
         count = (n - offset - CRC_SIZE) // _WIDTH[fmt]
-        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset).astype(np.float64)
+        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset).astype(
+            np.float64
+        )
         if not np.isfinite(values).all():
-            raise WireFormatError(f"{msg_type.name} holds NaN or infinite values", reason="non_finite")
+            raise WireFormatError(
+                f"{msg_type.name} holds NaN or infinite values", reason="non_finite"
+            )
         msg: Message
         if msg_type == MsgType.ESTIMATE:
             mean = values[:nx]

@@ -46,7 +46,9 @@ def estimates(draw: st.DrawFn) -> EstimateMsg:
 def policies(draw: st.DrawFn) -> PolicyMsg:
     M, nu, nx = draw(st.integers(1, 12)), draw(st.integers(1, 4)), draw(st.integers(1, 6))
     F = draw(hnp.arrays(np.float64, (M, nu, nx), elements=_f))
-    return PolicyMsg(draw(st.integers(0, 2**32 - 1)), F, draw(hnp.arrays(np.float64, (M, nu), elements=_f)))
+    return PolicyMsg(
+        draw(st.integers(0, 2**32 - 1)), F, draw(hnp.arrays(np.float64, (M, nu), elements=_f))
+    )
 
 
 def _as_wire(x: np.ndarray, fmt: str) -> np.ndarray:

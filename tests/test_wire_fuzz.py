@@ -15,14 +15,23 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from evtele.transport.segmentation import FD_LENGTHS, IsoTpProfile, Reassembler
-from evtele.wire import REJECT_REASONS, AckMsg, Codec, EstimateMsg, PolicyMsg, WireFormatError, crc32
+from evtele.wire import (
+    REJECT_REASONS,
+    AckMsg,
+    Codec,
+    EstimateMsg,
+    PolicyMsg,
+    WireFormatError,
+    crc32,
+)
 
 _CODEC = Codec()
 
 
 def _fast(n: int) -> settings:
-    return settings(max_examples=n, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
-
+    return settings(
+        max_examples=n, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None
+    )
 
 
 def _check(data: bytes) -> str:
@@ -77,10 +86,14 @@ def test_sealed_random_payloads_are_rejected_for_a_reason_or_exact(data: bytes) 
     flips=st.lists(st.integers(0, 8 * 400), max_size=3),
     extra=st.binary(max_size=8),
 )
-def test_mutated_valid_messages(fmt: str, nx: int, cut: int, flips: list[int], extra: bytes) -> None:
+def test_mutated_valid_messages(
+    fmt: str, nx: int, cut: int, flips: list[int], extra: bytes
+) -> None:
     rng = np.random.default_rng(nx)
-    msg = EstimateMsg(1, rng.normal(size=nx), np.eye(nx)) if nx % 2 else PolicyMsg(
-        1, rng.normal(size=(3, 2, nx)), rng.normal(size=(3, 2))
+    msg = (
+        EstimateMsg(1, rng.normal(size=nx), np.eye(nx))
+        if nx % 2
+        else PolicyMsg(1, rng.normal(size=(3, 2, nx)), rng.normal(size=(3, 2)))
     )
     data = bytearray(Codec(fmt).encode(msg, 7))  # type: ignore[arg-type]
     for bit in flips:
@@ -99,7 +112,9 @@ _frame = st.one_of(
 
 @_fast(500)
 @given(frames=st.lists(_frame, max_size=40), valid_len=st.integers(1, 300), fd=st.booleans())
-def test_reassembler_survives_garbage_and_recovers(frames: list[bytes], valid_len: int, fd: bool) -> None:
+def test_reassembler_survives_garbage_and_recovers(
+    frames: list[bytes], valid_len: int, fd: bool
+) -> None:
     """Random frames never raise; a valid message sent afterwards still comes out whole."""
     assembler = Reassembler(max_size=4096)
     for frame in frames:

@@ -56,7 +56,9 @@ def dbc() -> cantools.database.Database:
 
 
 def _load_generator() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("gen_test_vectors", ROOT / "tools" / "gen_test_vectors.py")
+    spec = importlib.util.spec_from_file_location(
+        "gen_test_vectors", ROOT / "tools" / "gen_test_vectors.py"
+    )
     assert spec and spec.loader
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -98,7 +100,9 @@ def test_vector_frames_reassemble_and_decode_with_the_dbc(
     assert all(len(d) == 8 for _, _, d in frames) or bus == "fd"
     data = _hex(entry["file"])
     assembler = Reassembler()
-    payloads = [assembler.feed(d) for can_id, _, d in frames if can_id in (ids.EST_DATA, ids.CTRL_DATA)]
+    payloads = [
+        assembler.feed(d) for can_id, _, d in frames if can_id in (ids.EST_DATA, ids.CTRL_DATA)
+    ]
     if entry["msg_type"] in ("ESTIMATE", "POLICY"):
         assert [p for p in payloads if p is not None] == [data]
         assert not assembler.errors
@@ -118,10 +122,16 @@ def test_vector_frames_reassemble_and_decode_with_the_dbc(
         if kind == "SingleFrame":
             assert first["SfDlFd"] == entry["size"] and first["SfSeq"] == entry["seq"]
         elif entry["size"] > 4095:
-            assert first["FfDlEscape"] == entry["size"] and str(first["FfxMsgType"]) == entry["msg_type"]
+            assert (
+                first["FfDlEscape"] == entry["size"]
+                and str(first["FfxMsgType"]) == entry["msg_type"]
+            )
         else:
             assert first["FfDl"] == entry["size"] and first["FfSeq"] == entry["seq"]
-            assert str(first["FfMsgType"]) == entry["msg_type"] and first["FfNx"] == entry["fields"]["nx"]
+            assert (
+                str(first["FfMsgType"]) == entry["msg_type"]
+                and first["FfNx"] == entry["fields"]["nx"]
+            )
 
 
 def test_generator_reproduces_the_committed_files(tmp_path: Path) -> None:
@@ -144,16 +154,24 @@ def test_dbc_identifiers_and_senders_match_the_code(dbc: cantools.database.Datab
     }
     assert set(by_id) == set(expected) == set(ids.PROTOCOL_IDS)
     for frame_id, (name, sender) in expected.items():
-        assert (by_id[frame_id].name, by_id[frame_id].senders, by_id[frame_id].length) == (name, [sender], 8)
+        assert (by_id[frame_id].name, by_id[frame_id].senders, by_id[frame_id].length) == (
+            name,
+            [sender],
+            8,
+        )
 
 
 def test_protocol_md_annotated_example_is_the_vector() -> None:
     """The byte-by-byte example of PROTOCOL.md section 4 is estimate_nx2_f32.hex."""
     text = (ROOT / "interfaces" / "PROTOCOL.md").read_text()
     block = text.split("Annotated (vector `estimate_nx2_f32`")[1].split("```")[1]
-    hex_bytes = "".join(re.match(r"((?:[0-9a-f]{2} )+)", line.strip() + " ").group(1)  # type: ignore[union-attr]
-                        for line in block.strip().splitlines())
+    hex_bytes = "".join(
+        re.match(r"((?:[0-9a-f]{2} )+)", line.strip() + " ").group(1)  # type: ignore[union-attr]
+        for line in block.strip().splitlines()
+    )
     assert bytes.fromhex(hex_bytes) == _hex("estimate_nx2_f32.hex")
-    frames_block = text.split("Frames of the exchange for `estimate_nx2_f32` on classic CAN")[1].split("```")[1]
+    frames_block = text.split("Frames of the exchange for `estimate_nx2_f32` on classic CAN")[
+        1
+    ].split("```")[1]
     lines = [line.split()[0] for line in frames_block.strip().splitlines()]
     assert lines == (VECTORS / "estimate_nx2_f32.classic.frames").read_text().split()

@@ -154,12 +154,25 @@ def generate(out: Path) -> list[Path]:
             "crc32": f"{crc32(data[:-4]):08x}",
         }
         if isinstance(msg, AckMsg):
-            frame = {"classic": [_frame_line(ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, False)],
-                     "fd": [_frame_line(ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, True)]}
+            frame = {
+                "classic": [
+                    _frame_line(
+                        ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, False
+                    )
+                ],
+                "fd": [
+                    _frame_line(
+                        ids.EST_ACK if msg.acked == MsgType.ESTIMATE else ids.CTRL_ACK, data, True
+                    )
+                ],
+            }
         else:
             entry["float_format"] = fmt
             msg_type = MsgType.ESTIMATE if isinstance(msg, EstimateMsg) else MsgType.POLICY
-            frame = {"classic": _exchange(msg_type, data, seq, False), "fd": _exchange(msg_type, data, seq, True)}
+            frame = {
+                "classic": _exchange(msg_type, data, seq, False),
+                "fd": _exchange(msg_type, data, seq, True),
+            }
         for bus, lines in frame.items():
             path = out / f"{name}.{bus}.frames"
             path.write_text("\n".join(lines) + "\n")
@@ -168,7 +181,9 @@ def generate(out: Path) -> list[Path]:
         entry["fields"] = _fields(msg)
         index.append(entry)
     index_path = out / "vectors.json"
-    index_path.write_text(json.dumps({"protocol_version": PROTOCOL_VERSION, "vectors": index}, indent=1) + "\n")
+    index_path.write_text(
+        json.dumps({"protocol_version": PROTOCOL_VERSION, "vectors": index}, indent=1) + "\n"
+    )
     written.append(index_path)
     return written
 
@@ -176,7 +191,9 @@ def generate(out: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
-    parser.add_argument("--check", action="store_true", help="compare with --out instead of writing")
+    parser.add_argument(
+        "--check", action="store_true", help="compare with --out instead of writing"
+    )
     args = parser.parse_args(argv)
     if not args.check:
         for path in generate(args.out):
@@ -184,8 +201,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         fresh = generate(Path(tmp))
-        stale = [p.name for p in fresh if not (args.out / p.name).is_file()
-                 or (args.out / p.name).read_bytes() != p.read_bytes()]
+        stale = [
+            p.name
+            for p in fresh
+            if not (args.out / p.name).is_file()
+            or (args.out / p.name).read_bytes() != p.read_bytes()
+        ]
     if stale:
         print("differ from the generator:", ", ".join(stale))
         return 1

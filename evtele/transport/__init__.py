@@ -87,6 +87,7 @@ def create_transport(name: str, **options: Any) -> Transport:
     unknown = sorted(set(options) - set(accepted))
     if unknown:
         raise TransportError(
-            f"transport {name!r} has no option {', '.join(unknown)}; its options: {', '.join(accepted)}"
+            f"transport {name!r} has no option {', '.join(unknown)}; "
+            f"its options: {', '.join(accepted)}"
         )
     return cls(**options)

@@ -133,7 +133,7 @@ class _Ledger:
 
 
 class Endpoint(ABC):
-    """One side of the link. The robot sends :class:`EstimateMsg`, the operator :class:`PolicyMsg`."""
+    """One side of the link: the robot sends EstimateMsg, the operator PolicyMsg."""
 
     def __init__(self, transport: Transport, side: Side) -> None:
         self.side: Side = side
@@ -166,7 +166,8 @@ class Endpoint(ABC):
         size = t.codec.encoded_size(msg)
         if size > t.max_message_bytes:
             raise TransportError(
-                f"{type(msg).__name__} of {size} bytes exceeds max_message_bytes={t.max_message_bytes}"
+                f"{type(msg).__name__} of {size} bytes exceeds "
+                f"max_message_bytes={t.max_message_bytes}"
             )
         with self._send_lock:
             seq = self._next_seq
@@ -323,9 +324,12 @@ class Transport(ABC):
                 return
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                shown = ", ".join(f"{kind} seq {seq} ({state})" for (kind, seq), state in pending.items())
+                shown = ", ".join(
+                    f"{kind} seq {seq} ({state})" for (kind, seq), state in pending.items()
+                )
                 raise TransportError(
-                    f"sync timed out after {timeout_s} s with {len(pending)} message(s) in flight: {shown}"
+                    f"sync timed out after {timeout_s} s with {len(pending)} message(s) "
+                    f"in flight: {shown}"
                 )
             self._ledger.wait(min(remaining, 0.02))
 
@@ -349,7 +353,9 @@ class Transport(ABC):
             "frames_ctrl": totals["ctrl"][0],
             "bus_time_est_s": totals["est"][1],
             "bus_time_ctrl_s": totals["ctrl"][1],
-            "bus_load": None if episode_duration_s is None else bus_load(bus_time, episode_duration_s),
+            "bus_load": None
+            if episode_duration_s is None
+            else bus_load(bus_time, episode_duration_s),
             "rejected": self.rejections.total,
             "rejected_by_reason": self.rejections.by_reason(),
             "messages_est": sum(r.kind == "est" for r in records),

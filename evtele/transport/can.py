@@ -26,6 +26,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,15 @@ _SENDER_ADDR = {"est": (ids.EST_DATA, ids.EST_FC), "ctrl": (ids.CTRL_DATA, ids.C
 _ACK_ID = {"est": ids.EST_ACK, "ctrl": ids.CTRL_ACK}
 
 
+def _in_parallel(calls: list[Callable[[], object]]) -> None:
+    """Run ``calls`` in threads and wait: each stop() joins threads that poll every 50 ms."""
+    threads = [threading.Thread(target=call, daemon=True) for call in calls]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=5.0)
+
+
 class CanEndpoint(Endpoint):
     """One node on the CAN bus, with its own bus object and threads."""
 
@@ -113,7 +123,9 @@ class CanEndpoint(Endpoint):
         try:
             self._tx_stack.send(data)
         except (RuntimeError, ValueError) as err:
-            raise TransportError(f"{self.side}: ISO-TP refused a {len(data)}-byte message: {err}") from err
+            raise TransportError(
+                f"{self.side}: ISO-TP refused a {len(data)}-byte message: {err}"
+            ) from err
 
     def _transmit_ack(self, data: bytes) -> None:
         fd = self._can.link_model.timing.fd
@@ -163,10 +175,8 @@ class CanEndpoint(Endpoint):
 
     def _close(self) -> None:
         self._stop.set()
-        for name in ("_tx_stack", "_rx_stack"):
-            stack = getattr(self, name, None)
-            if stack is not None:
-                stack.stop()
+        stacks = [getattr(self, name, None) for name in ("_tx_stack", "_rx_stack")]
+        _in_parallel([s.stop for s in stacks if s is not None])
         thread = getattr(self, "_rx_thread", None)
         if thread is not None:
             thread.join(timeout=1.0)
@@ -183,20 +193,28 @@ class _BusMonitor:
         self._transport = transport
         self._timing = transport.link_model.timing
         self._lock = threading.Lock()
-        self._totals: dict[str, list[float]] = {"est": [0, 0.0], "ctrl": [0, 0.0], "other": [0, 0.0]}
+        self._totals: dict[str, list[float]] = {
+            "est": [0, 0.0],
+            "ctrl": [0, 0.0],
+            "other": [0, 0.0],
+        }
         self._frame_time: dict[tuple[int, bool, bool], float] = {}
         self.last_frame = time.monotonic()
         self.bus = transport._open_bus()
         try:
             self.writer = can.Logger(str(log_path))
-            self.notifier = can.Notifier(self.bus, [self._on_frame, self.writer], timeout=_NOTIFIER_TIMEOUT_S)
+            self.notifier = can.Notifier(
+                self.bus, [self._on_frame, self.writer], timeout=_NOTIFIER_TIMEOUT_S
+            )
         except Exception:
             self.bus.shutdown()
             raise
 
     def _on_frame(self, msg: can.Message) -> None:
         self.last_frame = time.monotonic()
-        link = None if msg.is_extended_id or msg.is_error_frame else ids.link_of_id(msg.arbitration_id)
+        link = (
+            None if msg.is_extended_id or msg.is_error_frame else ids.link_of_id(msg.arbitration_id)
+        )
         key = (len(msg.data), bool(msg.is_fd), bool(msg.bitrate_switch))
         duration = self._frame_time.get(key)
         if duration is None:
@@ -283,7 +301,9 @@ class CanTransport(Transport):
         if interface is None:
             interface = "socketcan" if channel else "virtual"
         if interface not in ("virtual", "socketcan"):
-            raise TransportError(f"unknown CAN interface {interface!r}; use 'virtual' or 'socketcan'")
+            raise TransportError(
+                f"unknown CAN interface {interface!r}; use 'virtual' or 'socketcan'"
+            )
         if interface == "socketcan" and not channel:
             raise TransportError("the socketcan interface needs a channel, e.g. channel='vcan0'")
         if not 0 <= stmin <= 127:
@@ -321,9 +341,11 @@ class CanTransport(Transport):
             "ignore_config": True,
         }
         if self.interface == "virtual":
-            # Unbounded: a full queue would block the sender; every bus here is drained by a notifier.
+            # Unbounded: a full queue would block the sender; a notifier drains every bus here.
             kwargs["rx_queue_size"] = 0
-            kwargs["protocol"] = can.CanProtocol.CAN_FD if self.link_model.timing.fd else can.CanProtocol.CAN_20
+            kwargs["protocol"] = (
+                can.CanProtocol.CAN_FD if self.link_model.timing.fd else can.CanProtocol.CAN_20
+            )
         try:
             return can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as err:
@@ -357,7 +379,11 @@ class CanTransport(Transport):
 
     def _wait_monitor(self, timeout_s: float = 5.0) -> None:
         deadline = time.monotonic() + timeout_s
-        while self._monitor is not None and not self._monitor.drained() and time.monotonic() < deadline:
+        while (
+            self._monitor is not None
+            and not self._monitor.drained()
+            and time.monotonic() < deadline
+        ):
             time.sleep(0.01)
 
     def _link_idle(self) -> bool:
@@ -374,6 +400,22 @@ class CanTransport(Transport):
         return now - self._idle_since >= _QUIET_S
 
     # ------------------------------------------------------------ public
+    def wait_quiet(self, quiet_s: float = 0.05, timeout_s: float = 5.0) -> bool:
+        """Wait until no frame has been seen on the bus for ``quiet_s`` and no endpoint is
+        sending; False if that did not happen within ``timeout_s``."""
+        assert self._monitor is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            sending = any(
+                ep._tx_stack.transmitting()
+                for ep in self._endpoints.values()
+                if isinstance(ep, CanEndpoint)
+            )
+            if not sending and time.monotonic() - self._monitor.last_frame >= quiet_s:
+                return True
+            time.sleep(min(quiet_s / 2, 0.01))
+        return False
+
     def write_artifacts(self, out_dir: str | Path) -> list[Path]:
         """Write the candump log as ``out_dir/can.log`` (unless it is logged there live)."""
         out = Path(out_dir)
@@ -389,7 +431,9 @@ class CanTransport(Transport):
     def close(self) -> None:
         if self._closed:
             return
-        super().close()  # endpoints first: nothing new goes on the bus
+        self._closed = True
+        # endpoints first, so nothing new goes on the bus; then the monitor, once it has logged all
+        _in_parallel([ep._close for ep in self._endpoints.values()])
         if self._monitor is not None:
             self._wait_monitor()
             self._monitor.close()

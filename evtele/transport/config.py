@@ -104,12 +104,20 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     ``--can-interface``, ``--can-channel`` and ``--float-format`` to ``parser``."""
     group = parser.add_argument_group("transport")
     group.add_argument("--transport", default="memory", help="memory (default) or can")
-    group.add_argument("--can-fd", action="store_true", help="CAN FD frames (64 bytes) instead of classic")
     group.add_argument(
-        "--bitrate", type=_bitrate_arg, default=500_000, help="nominal bit rate, e.g. 500k (default), 1M"
+        "--can-fd", action="store_true", help="CAN FD frames (64 bytes) instead of classic"
     )
     group.add_argument(
-        "--data-bitrate", type=_bitrate_arg, default=2_000_000, help="CAN FD data-phase bit rate (default 2M)"
+        "--bitrate",
+        type=_bitrate_arg,
+        default=500_000,
+        help="nominal bit rate, e.g. 500k (default), 1M",
+    )
+    group.add_argument(
+        "--data-bitrate",
+        type=_bitrate_arg,
+        default=2_000_000,
+        help="CAN FD data-phase bit rate (default 2M)",
     )
     group.add_argument(
         "--can-interface",
@@ -119,5 +127,8 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument("--can-channel", default=None, help="e.g. vcan0 or can0 (implies socketcan)")
     group.add_argument(
-        "--float-format", choices=("float32", "float64"), default="float32", help="numbers on the wire"
+        "--float-format",
+        choices=("float32", "float64"),
+        default="float32",
+        help="numbers on the wire",
     )

@@ -114,7 +114,9 @@ class IsoTpProfile:
         frames = [pci + payload[:head]]
         per_cf = self.tx_dl - 1
         for i, start in enumerate(range(head, n, per_cf)):
-            frames.append(self._pad(bytes([0x20 | ((i + 1) & 0x0F)]) + payload[start : start + per_cf]))
+            frames.append(
+                self._pad(bytes([0x20 | ((i + 1) & 0x0F)]) + payload[start : start + per_cf])
+            )
         return frames
 
     def flow_control(self, status: int = 0, stmin: int = 0) -> bytes:

@@ -1,0 +1,239 @@
+"""Transport plumbing without a bus: registry, CLI options, bit-timing model, ISO-TP profile."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from evtele.errors import ConfigError, TransportError
+from evtele.transport import (
+    TransportOptions,
+    add_transport_arguments,
+    available_transports,
+    create_transport,
+    parse_bitrate,
+    register_transport,
+    transport_class,
+)
+from evtele.transport.memory import MemoryTransport
+from evtele.transport.segmentation import IsoTpProfile, Reassembler
+from evtele.transport.timing import (
+    CanBitTiming,
+    LinkModel,
+    bus_load,
+    classic_frame_bits,
+    fd_frame_bits,
+)
+
+
+# ----------------------------------------------------------------- registry
+def test_registry_names_and_unknown_name_lists_them() -> None:
+    assert available_transports() == ["can", "memory"]
+    with pytest.raises(TransportError, match=r"unknown transport 'udp'; available: can, memory"):
+        create_transport("udp")
+
+
+def test_unknown_option_lists_the_options() -> None:
+    with pytest.raises(TransportError, match=r"no option colour.*float_format"):
+        create_transport("memory", colour="red")
+
+
+def test_registry_imports_lazily() -> None:
+    code = "import evtele.transport, sys; print('can' in sys.modules, 'isotp' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_register_transport(monkeypatch: pytest.MonkeyPatch) -> None:
+    import evtele.transport as transport
+
+    monkeypatch.setattr(transport, "_REGISTRY", dict(transport._REGISTRY))
+    register_transport("loopback", "evtele.transport.memory", "MemoryTransport")
+    assert "loopback" in available_transports()
+    assert transport_class("loopback") is MemoryTransport
+    register_transport("broken", "evtele.transport.no_such_module", "X")
+    with pytest.raises(TransportError, match="cannot be loaded"):
+        create_transport("broken")
+    register_transport("notatransport", "evtele.wire", "Codec")
+    with pytest.raises(TransportError, match="is not a Transport"):
+        create_transport("notatransport")
+
+
+def test_bad_common_options() -> None:
+    with pytest.raises(TransportError):
+        create_transport("memory", float_format="float16")
+    with pytest.raises(TransportError):
+        create_transport("memory", blocksize=300)
+    with pytest.raises(TransportError):
+        create_transport("memory", bitrate=0)
+
+
+# ---------------------------------------------------------------- CLI options
+def _parse(*argv: str) -> TransportOptions:
+    parser = argparse.ArgumentParser()
+    add_transport_arguments(parser)
+    return TransportOptions.from_args(parser.parse_args(list(argv)))
+
+
+def test_cli_options_map_to_create_transport_arguments(tmp_path) -> None:  # noqa: ANN001
+    opts = _parse("--transport", "can", "--can-fd", "--bitrate", "1M", "--data-bitrate", "4M")
+    assert opts.kwargs(tmp_path) == {
+        "fd": True,
+        "bitrate": 1_000_000,
+        "data_bitrate": 4_000_000,
+        "float_format": "float32",
+        "interface": None,
+        "channel": None,
+        "log_path": tmp_path / "can.log",
+    }
+    sock = _parse("--transport", "can", "--can-interface", "socketcan", "--can-channel", "vcan0")
+    assert (sock.kwargs()["interface"], sock.kwargs()["channel"], sock.kwargs()["log_path"]) == (
+        "socketcan",
+        "vcan0",
+        None,
+    )
+    memory = _parse("--float-format", "float64")
+    assert memory.kwargs() == {
+        "fd": False,
+        "bitrate": 500_000,
+        "data_bitrate": 2_000_000,
+        "float_format": "float64",
+    }
+    with create_transport(memory.name, **memory.kwargs()) as link:
+        assert link.float_format == "float64"
+
+
+def test_cli_option_errors() -> None:
+    with pytest.raises(ConfigError, match="need --transport can"):
+        _parse("--can-channel", "vcan0")
+    with pytest.raises(ConfigError, match="needs --can-channel"):
+        _parse("--transport", "can", "--can-interface", "socketcan")
+    with pytest.raises(SystemExit):
+        _parse("--bitrate", "fast")
+
+
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [("500000", 500_000), ("500k", 500_000), ("1M", 1_000_000), ("2.5m", 2_500_000)],
+)
+def test_parse_bitrate(text: str, value: int) -> None:
+    assert parse_bitrate(text) == value
+
+
+@pytest.mark.parametrize("text", ["", "k", "-1", "0", "1.5", "abc"])
+def test_parse_bitrate_rejects(text: str) -> None:
+    with pytest.raises(ConfigError):
+        parse_bitrate(text)
+
+
+# ------------------------------------------------------------- bit timing
+def test_classic_frame_bits_known_values() -> None:
+    assert classic_frame_bits(8) == 135  # the textbook worst case, 11-bit ID
+    assert classic_frame_bits(8, extended_id=True) == 160
+    assert classic_frame_bits(0) == 55
+    assert classic_frame_bits(8, stuffing="none") == 111
+    with pytest.raises(ValueError):
+        classic_frame_bits(9)
+
+
+def test_fd_frame_bits_follow_protocol_md() -> None:
+    assert fd_frame_bits(64) == (34, 678)
+    assert fd_frame_bits(8) == (34, 113)
+    assert fd_frame_bits(13) == fd_frame_bits(16)  # padded to the next FD length
+    nominal, data = fd_frame_bits(20)  # CRC-21 from 20 bytes on
+    assert data == 5 + 160 + (21 + 160) // 4 - 4 + 4 + 21 + 7
+    assert fd_frame_bits(64, stuffing="none") == (30, 5 + 512 + 4 + 21 + 7)
+
+
+def test_frame_time() -> None:
+    classic = CanBitTiming(bitrate=500_000)
+    assert classic.frame_time_s(8) == pytest.approx(270e-6)
+    fd = CanBitTiming(bitrate=500_000, data_bitrate=2_000_000, fd=True)
+    assert fd.frame_time_s(64) == pytest.approx(34 / 500e3 + 678 / 2e6)
+    assert fd.frame_time_s(64, brs=False) == pytest.approx(712 / 500e3)
+    assert fd.frame_time_s(8, fd=False) == classic.frame_time_s(8)
+    with pytest.raises(ValueError):
+        CanBitTiming(stuffing="some")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("n", "fd", "data_frames"),
+    [
+        (7, False, 1),
+        (8, False, 2),
+        (72, False, 1 + 10),  # 1 + ceil((72 - 6)/7)
+        (4095, False, 1 + 585),
+        (4096, False, 1 + 585),  # escape: 1 + ceil((4096 - 2)/7)
+        (80_020, False, 1 + 11_432),
+        (62, True, 1),
+        (63, True, 2),
+        (72, True, 2),
+        (4095, True, 1 + 65),
+        (4096, True, 1 + 65),  # 1 + ceil((4096 - 58)/63)
+        (80_020, True, 1 + 1_270),
+    ],
+)
+def test_frame_counts_follow_protocol_md(n: int, fd: bool, data_frames: int) -> None:
+    profile = IsoTpProfile(fd=fd)
+    groups, fc = profile.frame_lengths(n)
+    assert sum(c for _, c in groups) == data_frames
+    assert fc == (0 if data_frames == 1 else 1)
+    cost = LinkModel(CanBitTiming(fd=fd)).cost(n)
+    assert cost.frames == data_frames + fc + 1  # + the ack
+    assert LinkModel(CanBitTiming(fd=fd), acks=False).cost(n).frames == data_frames + fc
+
+
+def test_blocksize_adds_flow_control() -> None:
+    # 20 consecutive frames in blocks of 8: FC after the FF, after CF 8 and after CF 16
+    n = 6 + 20 * 7
+    assert IsoTpProfile(blocksize=8).frame_lengths(n)[1] == 3
+    assert IsoTpProfile(blocksize=20).frame_lengths(n)[1] == 1
+
+
+def test_paper_orientation_policy_needs_over_a_second_at_1mbit() -> None:
+    cost = LinkModel(CanBitTiming(bitrate=1_000_000)).cost(80_020)  # arm, M = 2000, float32
+    assert cost.bus_time_s > 1.0
+    assert bus_load(cost.bus_time_s, 20.0) == pytest.approx(cost.bus_time_s / 20.0)
+    with pytest.raises(ValueError):
+        bus_load(1.0, 0.0)
+
+
+# ------------------------------------------------------------- segmentation
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(1, 9000), fd=st.booleans(), blocksize=st.integers(0, 3))
+def test_segment_matches_frame_lengths_and_reassembles(n: int, fd: bool, blocksize: int) -> None:
+    profile = IsoTpProfile(fd=fd, blocksize=blocksize)
+    payload = bytes((i * 7) & 0xFF for i in range(n))
+    frames = profile.segment(payload)
+    groups, _ = profile.frame_lengths(n)
+    assert sorted(len(f) for f in frames) == sorted(
+        length for length, c in groups for _ in range(c)
+    )
+    assembler = Reassembler()
+    out = [assembler.feed(f) for f in frames]
+    assert out[-1] == payload and not assembler.errors
+    if n > 4095:
+        assert frames[0][:2] == b"\x10\x00" and int.from_bytes(frames[0][2:6], "big") == n
+
+
+def test_reassembler_reasons() -> None:
+    profile = IsoTpProfile()
+    frames = profile.segment(bytes(100))
+    cases = {
+        "isotp_unexpected_cf": [frames[1]],
+        "isotp_sequence": [frames[0], frames[2]],
+        "isotp_interrupted": [frames[0], frames[1], frames[0]],
+        "isotp_bad_frame": [b"\x07\x01\x02", b"", b"\x45\x00", b"\x00", b"\x10\x02" + bytes(6)],
+        "isotp_unexpected_fc": [profile.flow_control()],
+        "isotp_too_long": [b"\x10\x00\x7f\xff\xff\xff\x00\x00"],
+    }
+    for reason, sequence in cases.items():
+        assembler = Reassembler()
+        for frame in sequence:
+            assert assembler.feed(frame) is None
+        assert reason in assembler.errors, reason
