@@ -30,7 +30,9 @@ def dare_gain(
     """LQR gain ``F [nu, nx]`` and Riccati solution ``P [nx, nx]`` (eq. (8)).
 
     ``A [nx, nx]``, ``B [nx, nu]``, ``Q [nx, nx]`` symmetric positive
-    semidefinite, ``R [nu, nu]`` symmetric positive definite.
+    semidefinite, ``R [nu, nu]`` symmetric positive definite. Raises
+    :class:`~evtele.errors.SolverError` if the resulting ``A + B F`` is not
+    stable (e.g. ``Q = 0`` on a marginally stable robot).
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
@@ -59,6 +61,13 @@ def dare_gain(
         ) from err
     P = 0.5 * (P + P.T)
     F = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    rho = float(np.max(np.abs(np.linalg.eigvals(A + B @ F))))
+    if not rho < 1.0:
+        # scipy returns a solution of the equation that need not stabilise, e.g. P = 0 for Q = 0
+        raise SolverError(
+            f"the LQR gain does not stabilise the system (spectral radius {rho:.6g} >= 1); "
+            f"give a Q that sees every unstable or marginal mode"
+        )
     return F, P
 
 
