@@ -237,3 +237,48 @@ def test_reassembler_reasons() -> None:
         for frame in sequence:
             assert assembler.feed(frame) is None
         assert reason in assembler.errors, reason
+
+
+# ------------------------------------------------------------- bench_bus.py
+def _load_bench():  # noqa: ANN202
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench_bus.py"
+    spec = importlib.util.spec_from_file_location("bench_bus", path)
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_traffic_cost_skips_zero_sizes_and_sums_the_model() -> None:
+    from evtele.transport.timing import traffic_cost
+
+    model = LinkModel(CanBitTiming(bitrate=1_000_000))
+    cost = traffic_cost(model, [72, 0, 72, 0], [0, 80_020], duration_s=20.0)
+    assert (cost.messages_est, cost.messages_ctrl) == (2, 1)
+    assert cost.frames_est == 2 * model.cost(72).frames
+    assert cost.bus_time_ctrl_s == model.cost(80_020).bus_time_s == cost.longest_message_s
+    assert cost.bus_load == pytest.approx((cost.bus_time_est_s + cost.bus_time_ctrl_s) / 20.0)
+
+
+def test_bench_bus_prints_a_table_and_json_last(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    bench = _load_bench()
+    assert bench.main(["--estimates", "250", "--policies", "8", "--horizon", "900"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    report = json.loads(lines[-1])
+    assert report["scenario"]["estimates"] == 250 and report["scenario"]["policy_bytes"] == 36_020
+    rows = {(r["bus"], r["mix"]): r for r in report["results"]}
+    assert set(rows) == {
+        (b, m) for b in ("classic-500k", "classic-1M", "fd-500k/2M") for m in ("event", "periodic")
+    }
+    for bus in ("classic-500k", "classic-1M", "fd-500k/2M"):
+        event, periodic = rows[(bus, "event")], rows[(bus, "periodic")]
+        assert event["messages_est"] == 250 and periodic["messages_est"] == 2000
+        assert periodic["messages_ctrl"] == 20 and event["bus_load"] < periodic["bus_load"]
+    # the orientation figure of the issue: 2000 steps of the arm policy, classic 1 Mbit/s, > 1 s
+    assert rows[("classic-1M", "periodic")]["longest_message_s"] > 1.0
+    assert any("periodic" in line for line in lines[:-1])

@@ -28,6 +28,7 @@ simulator and ``tools/bench_bus.py`` can use it too.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -38,7 +39,9 @@ __all__ = [
     "CanBitTiming",
     "LinkModel",
     "MessageCost",
+    "TrafficCost",
     "bus_load",
+    "traffic_cost",
     "classic_frame_bits",
     "fd_frame_bits",
 ]
@@ -158,3 +161,46 @@ def bus_load(bus_time_s: float, duration_s: float) -> float:
     if duration_s <= 0:
         raise ValueError("the episode duration must be positive")
     return bus_time_s / duration_s
+
+
+@dataclass(frozen=True)
+class TrafficCost:
+    """Bus use of an episode's messages on one bus (see :func:`traffic_cost`)."""
+
+    messages_est: int
+    messages_ctrl: int
+    payload_bytes_est: int
+    payload_bytes_ctrl: int
+    frames_est: int
+    frames_ctrl: int
+    bus_time_est_s: float
+    bus_time_ctrl_s: float
+    bus_load: float  # (bus_time_est_s + bus_time_ctrl_s) / duration
+    longest_message_s: float  # bus time of the largest single message
+
+
+def traffic_cost(
+    model: LinkModel, est_bytes: Iterable[int], ctrl_bytes: Iterable[int], duration_s: float
+) -> TrafficCost:
+    """Cost of sending estimates of sizes ``est_bytes`` and policies of sizes ``ctrl_bytes``.
+
+    Sizes of 0 are skipped, so the episode arrays ``bytes_est_msg`` [K] and
+    ``bytes_ctrl_msg`` [C] (0 where nothing was sent) can be passed as they are.
+    """
+    totals = {}
+    longest = 0.0
+    for kind, sizes in (("est", est_bytes), ("ctrl", ctrl_bytes)):
+        n = payload = frames = 0
+        time_s = 0.0
+        cache: dict[int, MessageCost] = {}
+        for size in sizes:
+            size = int(size)
+            if size <= 0:
+                continue
+            cost = cache.get(size) or cache.setdefault(size, model.cost(size))
+            n, payload, frames = n + 1, payload + size, frames + cost.frames
+            time_s += cost.bus_time_s
+            longest = max(longest, cost.bus_time_s)
+        totals[kind] = (n, payload, frames, time_s)
+    (ne, be, fe, te), (nc, bc, fc, tc) = totals["est"], totals["ctrl"]
+    return TrafficCost(ne, nc, be, bc, fe, fc, te, tc, bus_load(te + tc, duration_s), longest)
