@@ -282,3 +282,30 @@ def test_bench_bus_prints_a_table_and_json_last(capsys: pytest.CaptureFixture[st
     # the orientation figure of the issue: 2000 steps of the arm policy, classic 1 Mbit/s, > 1 s
     assert rows[("classic-1M", "periodic")]["longest_message_s"] > 1.0
     assert any("periodic" in line for line in lines[:-1])
+
+
+# ------------------------------------------------------------- memory inject
+def test_memory_inject_rejects_garbage_and_delivers_valid_bytes() -> None:
+    import numpy as np
+
+    from evtele.wire import AckMsg, Codec, EstimateMsg, MsgType
+
+    with create_transport("memory") as link:
+        assert isinstance(link, MemoryTransport)
+        codec = Codec()
+        est = EstimateMsg(4, [1.0, 2.0], np.eye(2))
+        link.inject("operator", b"\x01\x02garbage")
+        link.inject("operator", codec.encode(est, 50)[:-1])
+        link.inject("robot", codec.encode(est, 50))  # an estimate sent to the robot
+        link.inject("robot", codec.encode(AckMsg(MsgType.ESTIMATE, 9)), ack=True)
+        link.inject("robot", b"\x00" * 8, ack=True)
+        reasons = {"crc": 2, "unexpected_ack": 1, "version": 1, "wrong_type": 1}
+        assert link.stats()["rejected_by_reason"] == reasons
+        link.inject("operator", codec.encode(est, 50))
+        link.inject("operator", codec.encode(est, 50))  # the same seq again: not delivered twice
+        assert link.endpoint("operator").receive() == [est]
+        # both were acknowledged, and the robot never sent seq 50: two unexpected acks
+        reasons.update(duplicate=1, unexpected_ack=3)
+        assert link.stats()["rejected_by_reason"] == reasons and link.stats()["rejected"] == 8
+        with pytest.raises(TransportError):
+            link.inject("plant", b"")  # type: ignore[arg-type]

@@ -136,3 +136,16 @@ def test_arm_and_ur5_sizes(kind: str, fmt: str) -> None:
         stats = link.stats()
         assert stats["rejected"] == 0
         assert stats["frames_ctrl"] == sum(r.frames for r in link.records if r.kind == "ctrl")
+
+
+@pytest.mark.parametrize("kind", list(TRANSPORTS))
+def test_without_acks(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    with _make(kind, acks=False) as link:
+        assert not link.acks
+        sent = link.endpoint("robot").send(_estimate(rng, 4))
+        link.sync(timeout_s=10)
+        assert link.endpoint("operator").receive() == [sent]
+        no_ack = link.link_model.cost(72)
+        assert link.stats()["frames_est"] == no_ack.frames == link.records[0].frames
+        assert link.stats()["rejected"] == 0

@@ -311,7 +311,8 @@ class CanTransport(Transport):
         if isotp_timeout_s <= 0:
             raise TransportError("isotp_timeout_s must be positive")
         self.interface = interface
-        self.channel = channel or f"evtele-{uuid.uuid4().hex[:12]}"
+        # 15 characters, the limit of a Linux interface name, so can-utils can replay the log
+        self.channel = channel or f"evtele-{uuid.uuid4().hex[:8]}"
         self._stmin = stmin
         self._isotp_timeout_ms = max(1, round(isotp_timeout_s * 1000))
         self._tmpdir: tempfile.TemporaryDirectory[str] | None = None
