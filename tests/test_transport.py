@@ -157,6 +157,10 @@ def test_frame_time() -> None:
     assert fd.frame_time_s(64) == pytest.approx(34 / 500e3 + 678 / 2e6)
     assert fd.frame_time_s(64, brs=False) == pytest.approx(712 / 500e3)
     assert fd.frame_time_s(8, fd=False) == classic.frame_time_s(8)
+    longer_gap = CanBitTiming(bitrate=500_000, ifs_bits=10)
+    assert longer_gap.frame_time_s(8) == pytest.approx((135 + 7) / 500e3)
+    with create_transport("memory", ifs_bits=10) as link:
+        assert link.link_model.timing.ifs_bits == 10
     with pytest.raises(ValueError):
         CanBitTiming(stuffing="some")  # type: ignore[arg-type]
 

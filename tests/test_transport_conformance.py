@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from evtele.errors import TransportError
-from evtele.transport import Transport, create_transport
+from evtele.transport import Transport, available_transports, create_transport
 from evtele.wire import Codec, EstimateMsg, PolicyMsg
 
 TRANSPORTS = {
@@ -30,6 +30,10 @@ STATS_KEYS = {
     "bus_load",
     "rejected",
 }
+
+
+def test_every_registered_transport_is_in_the_suite() -> None:
+    assert sorted({name for name, _ in TRANSPORTS.values()}) == available_transports()
 
 
 def _make(kind: str, **extra: object) -> Transport:

@@ -253,7 +253,8 @@ class CanTransport(Transport):
     Options (besides ``float_format``, ``acks``, ``blocksize``, ``max_message_bytes``):
 
     - ``fd``: CAN FD frames (64 bytes) instead of classic (8 bytes);
-    - ``bitrate``, ``data_bitrate``, ``brs``, ``stuffing``: the bit-timing model;
+    - ``bitrate``, ``data_bitrate``, ``brs``, ``stuffing``, ``ifs_bits``: the bit-timing model
+      (:class:`~evtele.transport.timing.CanBitTiming`);
     - ``interface``: ``"virtual"`` or ``"socketcan"``; ``None`` picks socketcan
       when a ``channel`` is named, else virtual;
     - ``channel``: bus channel; ``None`` on the virtual bus makes a unique one;
@@ -275,6 +276,7 @@ class CanTransport(Transport):
         data_bitrate: int = 2_000_000,
         brs: bool = True,
         stuffing: Stuffing = "worst",
+        ifs_bits: int = 3,
         interface: str | None = None,
         channel: str | None = None,
         float_format: FloatFormat = "float32",
@@ -287,7 +289,12 @@ class CanTransport(Transport):
     ) -> None:
         try:
             timing = CanBitTiming(
-                bitrate=bitrate, data_bitrate=data_bitrate, fd=fd, brs=brs, stuffing=stuffing
+                bitrate=bitrate,
+                data_bitrate=data_bitrate,
+                fd=fd,
+                brs=brs,
+                stuffing=stuffing,
+                ifs_bits=ifs_bits,
             )
         except ValueError as err:
             raise TransportError(f"invalid bus timing: {err}") from err

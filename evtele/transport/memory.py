@@ -40,7 +40,7 @@ class MemoryEndpoint(Endpoint):
 
 class MemoryTransport(Transport):
     """The ``memory`` transport. Options as :class:`~evtele.transport.base.Transport`, plus
-    the modelled bus: ``fd``, ``bitrate``, ``data_bitrate``, ``brs``, ``stuffing``."""
+    the modelled bus: ``fd``, ``bitrate``, ``data_bitrate``, ``brs``, ``stuffing``, ``ifs_bits``."""
 
     name = "memory"
     bus_time_source = "model"
@@ -55,12 +55,18 @@ class MemoryTransport(Transport):
         data_bitrate: int = 2_000_000,
         brs: bool = True,
         stuffing: Stuffing = "worst",
+        ifs_bits: int = 3,
         blocksize: int = 0,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
         try:
             timing = CanBitTiming(
-                bitrate=bitrate, data_bitrate=data_bitrate, fd=fd, brs=brs, stuffing=stuffing
+                bitrate=bitrate,
+                data_bitrate=data_bitrate,
+                fd=fd,
+                brs=brs,
+                stuffing=stuffing,
+                ifs_bits=ifs_bits,
             )
         except ValueError as err:
             raise TransportError(f"invalid bus timing: {err}") from err

@@ -107,6 +107,8 @@ class CanBitTiming:
             raise ValueError("bit rates must be positive")
         if self.stuffing not in ("worst", "none"):
             raise ValueError("stuffing must be 'worst' or 'none'")
+        if self.ifs_bits < 0:
+            raise ValueError("ifs_bits must be >= 0")
 
     def frame_time_s(self, n: int, *, fd: bool | None = None, brs: bool | None = None) -> float:
         """Bus time of one frame with ``n`` data bytes (``fd``/``brs`` default to the bus's)."""
