@@ -190,7 +190,7 @@ def test_bus_fuzz_random_frames_between_valid_messages(link: CanTransport) -> No
             frames.append((int(rng.choice(id_choices)), bytes(data)))
         n_frames += len(frames)
         _inject(link, frames)
-        assert link.wait_quiet(quiet_s=0.05)
+        assert link.wait_quiet(quiet_s=0.1)
         _exchange(link, rng)
     assert n_frames == 150
     assert link.rejections.total > 0 and _threads_alive(link)

@@ -409,17 +409,21 @@ class CanTransport(Transport):
 
     # ------------------------------------------------------------ public
     def wait_quiet(self, quiet_s: float = 0.05, timeout_s: float = 5.0) -> bool:
-        """Wait until no frame has been seen on the bus for ``quiet_s`` and no endpoint is
-        sending; False if that did not happen within ``timeout_s``."""
+        """Wait until no endpoint is sending, each has read what its bus holds, and no frame
+        has been seen for ``quiet_s``; False if that did not happen within ``timeout_s``."""
         assert self._monitor is not None
+        endpoints = [ep for ep in self._endpoints.values() if isinstance(ep, CanEndpoint)]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            sending = any(
-                ep._tx_stack.transmitting()
-                for ep in self._endpoints.values()
-                if isinstance(ep, CanEndpoint)
+            sending = any(ep._tx_stack.transmitting() for ep in endpoints)
+            unread = any(
+                getattr(ep.bus, "queue", None) and ep.bus.queue.qsize() for ep in endpoints
             )
-            if not sending and time.monotonic() - self._monitor.last_frame >= quiet_s:
+            if (
+                not sending
+                and not unread
+                and time.monotonic() - self._monitor.last_frame >= quiet_s
+            ):
                 return True
             time.sleep(min(quiet_s / 2, 0.01))
         return False
