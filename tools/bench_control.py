@@ -1,0 +1,235 @@
+"""Benchmark of evtele's iLQG against Crocoddyl (not a test; ``make bench``).
+
+Problems (the same as tests/test_control_crocoddyl.py):
+
+- arm: the paper's reach, two-link arm, T = 2000, ts = 0.01, no limits,
+  against ``crocoddyl.SolverFDDP``;
+- ur5: UR5 reach with its URDF torque limits (150/28 Nm), T = 100, against
+  ``crocoddyl.SolverBoxFDDP``. Gravity is set to zero on both sides, because
+  Crocoddyl 3.2.1's FreeFwdDynamics ignores it under pin 4.1.0.
+
+Both solvers start from the same zero-torque rollout and run to the same
+accuracy (see TH_STOP / SETTINGS); solver objects are built outside the timing. Each timing is the best of ``--repeat`` runs (the machine is
+shared). Also reported: numba compile time (fresh cache, in a subprocess) and
+cached load time, ``policy_cost`` at T = 2000, a warm vs a cold replan, and the
+closed-loop paper episode. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from evtele.control import ILQGController, ILQGSettings, ILQGSolver, QuadraticCost, paper_arm_cost, policy_cost
+from evtele.robot import load_robot
+
+# Both solvers run to the same accuracy (cost to ~1e-12 relative): Crocoddyl's
+# default th_stop (1e-9) stops the arm after 4 iterations, 5e-6 away in cost.
+TH_STOP = 1e-16
+SETTINGS = ILQGSettings(tol_cost_rel=1e-12, tol_grad=1e-10, max_iterations=100)
+
+X0_ARM = np.array([0.0, np.pi, 0.0, 0.0])
+XG_ARM = np.array([np.pi / 2, 0.0, 0.0, 0.0])
+
+
+def _croc_problem(crocoddyl, robot, x0, T, Q, R, Qf, x_ref, with_limits):
+    dt, nu = robot.ts_s, robot.nu
+    state = crocoddyl.StateMultibody(robot.model)
+    act = crocoddyl.ActuationModelFull(state)
+    run = crocoddyl.CostModelSum(state, nu)
+    run.addCost("u", crocoddyl.CostModelResidual(
+        state, crocoddyl.ActivationModelWeightedQuad(2.0 * R / dt),
+        crocoddyl.ResidualModelControl(state, nu)), 1.0)
+    if np.any(Q):
+        run.addCost("x", crocoddyl.CostModelResidual(
+            state, crocoddyl.ActivationModelWeightedQuad(2.0 * Q / dt),
+            crocoddyl.ResidualModelState(state, x_ref, nu)), 1.0)
+    term = crocoddyl.CostModelSum(state, nu)
+    term.addCost("x", crocoddyl.CostModelResidual(
+        state, crocoddyl.ActivationModelWeightedQuad(2.0 * Qf),
+        crocoddyl.ResidualModelState(state, x_ref, nu)), 1.0)
+    m_run = crocoddyl.IntegratedActionModelEuler(
+        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, run), dt)
+    m_term = crocoddyl.IntegratedActionModelEuler(
+        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, term), 0.0)
+    if with_limits:
+        m_run.u_lb = robot.u_min.copy()
+        m_run.u_ub = robot.u_max.copy()
+    return crocoddyl.ShootingProblem(x0, [m_run] * T, m_term)
+
+
+def _best(fn, repeat):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _compile_time() -> float:
+    """Seconds to import and JIT the kernels with an empty numba cache (fresh process)."""
+    code = (
+        "import time, numpy as np; t=time.perf_counter();"
+        "from evtele.robot import load_robot; from evtele.control import ILQGSolver, paper_arm_cost;"
+        "r=load_robot('ur5'); from evtele.control import QuadraticCost;"
+        "c=QuadraticCost(0.0, np.full(6, 1e-4), 1e4, np.full(12, 1.0));"
+        "ILQGSolver(r, c).solve(np.zeros(12), 20);"
+        "print(time.perf_counter()-t)"
+    )
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, NUMBA_CACHE_DIR=d)
+        fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                               text=True, check=True)
+        warm = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                              text=True, check=True)
+    return float(fresh.stdout.strip()), float(warm.stdout.strip())
+
+
+def _episode_time() -> float:
+    robot = load_robot("two_link_arm")
+    K = 2000
+    ctrl = ILQGController(robot, paper_arm_cost(XG_ARM), K)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    x, applied = X0_ARM.copy(), None
+    for k in range(K):
+        if k % 100 == 0:
+            new = ctrl.design(k, x)
+            j_new = ctrl.cost_of(new, k, x)
+            j_old = ctrl.cost_of(applied, k, x) if applied is not None else np.inf
+            if abs(j_new - j_old) >= 1e-6:
+                applied = new
+        x = robot.step(x, applied(k, x)) + rng.normal(0.0, 2e-4, 4)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    import crocoddyl
+
+    out: dict[str, float | int] = {}
+    compile_s, load_s = _compile_time()
+    out["numba_first_run_s"], out["numba_cached_run_s"] = compile_s, load_s
+    print(f"numba: first process with an empty cache {compile_s:.2f} s (import + compile + "
+          f"tiny solve), with the cache {load_s:.2f} s")
+
+    # ------------------------------------------------------------- arm
+    arm = load_robot("two_link_arm")
+    T = 2000
+    cost = paper_arm_cost(XG_ARM)
+    solver = ILQGSolver(arm, cost, SETTINGS)
+    solver.solve(X0_ARM, T)
+    t_ev, res = _best(lambda: solver.solve(X0_ARM, T), args.repeat)
+    prob = _croc_problem(crocoddyl, arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4),
+                         np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False)
+    us0 = [np.zeros(2)] * T
+    xs0 = prob.rollout(us0)
+    s_fddp = crocoddyl.SolverFDDP(prob)
+    s_fddp.th_stop = TH_STOP
+
+    def croc_arm():
+        s_fddp.solve(xs0, us0, 100, True)
+        return s_fddp
+
+    t_cr, s_arm = _best(croc_arm, args.repeat)
+    it_ev, it_cr = res.iterations, s_arm.iter
+    # Crocoddyl runs its knots on nthreads OpenMP threads by default; evtele is
+    # single-threaded. Also time Crocoddyl on one thread (on a loaded 2-core
+    # machine its threaded timing is the noisier one).
+    nthreads = prob.nthreads
+    prob.nthreads = 1
+    t_cr1, s_arm1 = _best(croc_arm, args.repeat)
+    prob.nthreads = nthreads
+    out["arm_crocoddyl_nthreads"] = int(nthreads)
+    out["arm_per_iter_ratio_vs_1thread"] = (t_ev / it_ev) / (t_cr1 / s_arm1.iter)
+    out.update(
+        arm_evtele_iterations=it_ev, arm_crocoddyl_iterations=it_cr,
+        arm_evtele_total_s=t_ev, arm_crocoddyl_total_s=t_cr,
+        arm_evtele_per_iter_ms=1e3 * t_ev / it_ev, arm_crocoddyl_per_iter_ms=1e3 * t_cr / it_cr,
+        arm_per_iter_ratio=(t_ev / it_ev) / (t_cr / it_cr), arm_total_ratio=t_ev / t_cr,
+        arm_cost_rel_diff=abs(res.cost - s_arm.cost) / abs(s_arm.cost),
+    )
+    tm = res.timings
+    print(f"arm T={T}: evtele {it_ev} it, {1e3 * t_ev:.1f} ms ({1e3 * t_ev / it_ev:.2f} ms/it; "
+          f"forward+jacobians {1e3 * tm.forward_s:.1f}, backward {1e3 * tm.backward_s:.1f}, "
+          f"cost derivatives {1e3 * tm.derivatives_s:.1f} ms) | crocoddyl FDDP {it_cr} it, "
+          f"{1e3 * t_cr:.1f} ms ({1e3 * t_cr / it_cr:.2f} ms/it, {nthreads} threads; "
+          f"{1e3 * t_cr1 / s_arm1.iter:.2f} ms/it on 1 thread) | ratio per it "
+          f"{out['arm_per_iter_ratio']:.2f}, total {out['arm_total_ratio']:.2f} | cost "
+          f"{res.cost:.12e} vs {s_arm.cost:.12e}")
+
+    t_pc, _ = _best(lambda: policy_cost(res.policy, arm, cost, 0, X0_ARM, T), args.repeat)
+    out["policy_cost_T2000_ms"] = 1e3 * t_pc
+    print(f"policy_cost at T=2000: {1e3 * t_pc:.2f} ms")
+
+    # warm vs cold replan 1 s in
+    rng = np.random.default_rng(5)
+    x = X0_ARM.copy()
+    for k in range(100):
+        x = arm.step(x, res.policy(k, x)) + rng.normal(0.0, 2e-4, 4)
+    t_w, warm = _best(lambda: solver.solve(x, T - 100, 100, warm_start=res.policy), args.repeat)
+    t_c, cold = _best(lambda: solver.solve(x, T - 100, 100), args.repeat)
+    out.update(replan_warm_iterations=warm.iterations, replan_cold_iterations=cold.iterations,
+               replan_warm_ms=1e3 * t_w, replan_cold_ms=1e3 * t_c)
+    print(f"replan at k=100: warm {warm.iterations} it {1e3 * t_w:.1f} ms, cold {cold.iterations} "
+          f"it {1e3 * t_c:.1f} ms, costs {warm.cost:.10e} / {cold.cost:.10e}")
+
+    t_ep, _ = _best(_episode_time, max(1, args.repeat // 2))
+    out["episode_s"] = t_ep
+    print(f"closed-loop paper episode (2000 steps, 20 warm replans, 2 J_pi each): {t_ep:.2f} s")
+
+    # ------------------------------------------------------------- ur5
+    ur5 = load_robot("ur5")
+    ur5.model.gravity = pin.Motion.Zero()
+    T5 = 100
+    x0 = np.zeros(12)
+    xg = np.concatenate([np.array([1.5, -1.5, 1.5, 1.5, 1.5, 1.5]), np.zeros(6)])
+    Q = np.concatenate([np.ones(6), np.full(6, 0.01)])
+    R = np.full(6, 1e-4)
+    Qf = np.concatenate([np.full(6, 1e3), np.full(6, 1e2)])
+    c5 = QuadraticCost(Q=Q, R=R, Qf=Qf, x_ref=xg)
+    s5 = ILQGSolver(ur5, c5, SETTINGS)
+    s5.solve(x0, T5)
+    t_ev5, r5 = _best(lambda: s5.solve(x0, T5), args.repeat)
+    prob5 = _croc_problem(crocoddyl, ur5, x0, T5, Q, R, Qf, xg, True)
+    u50 = [np.zeros(6)] * T5
+    x50 = prob5.rollout(u50)
+    s_box = crocoddyl.SolverBoxFDDP(prob5)
+    s_box.th_stop = TH_STOP
+
+    def croc_ur5():
+        s_box.solve(x50, u50, 200, True)
+        return s_box
+
+    t_cr5, sc5 = _best(croc_ur5, args.repeat)
+    out.update(
+        ur5_evtele_iterations=r5.iterations, ur5_crocoddyl_iterations=sc5.iter,
+        ur5_evtele_total_s=t_ev5, ur5_crocoddyl_total_s=t_cr5,
+        ur5_evtele_per_iter_ms=1e3 * t_ev5 / r5.iterations,
+        ur5_crocoddyl_per_iter_ms=1e3 * t_cr5 / sc5.iter,
+        ur5_per_iter_ratio=(t_ev5 / r5.iterations) / (t_cr5 / sc5.iter),
+        ur5_total_ratio=t_ev5 / t_cr5,
+        ur5_cost_rel_diff=abs(r5.cost - sc5.cost) / abs(sc5.cost),
+        ur5_qp_solves=r5.qp_solves,
+    )
+    print(f"ur5 T={T5} (limits): evtele {r5.iterations} it, {1e3 * t_ev5:.1f} ms "
+          f"({1e3 * t_ev5 / r5.iterations:.2f} ms/it, {r5.qp_solves} box QPs in "
+          f"{1e3 * r5.timings.qp_s:.1f} ms) | crocoddyl BoxFDDP {sc5.iter} it, {1e3 * t_cr5:.1f} ms "
+          f"({1e3 * t_cr5 / sc5.iter:.2f} ms/it) | ratio per it {out['ur5_per_iter_ratio']:.2f}, "
+          f"total {out['ur5_total_ratio']:.2f} | cost {r5.cost:.12e} vs {sc5.cost:.12e}")
+    print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()
