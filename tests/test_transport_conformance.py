@@ -8,6 +8,7 @@ acceptance sizes: the arm (nx=4, nu=2, M=2000) and the UR5 (nx=12, nu=6, M=300).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 
 import numpy as np
@@ -91,6 +92,7 @@ def test_messages_arrive_in_order_and_are_counted(link: Transport) -> None:
     assert stats["bus_time_est_s"] == pytest.approx(sum(r.bus_time_s for r in records))
     assert stats["bus_load"] == pytest.approx(stats["bus_time_est_s"] / 2.0)
     assert link.stats()["bus_load"] is None
+    json.loads(json.dumps(stats))  # goes into summary.json as it is
 
 
 def test_sides_send_only_their_message_type(link: Transport) -> None:

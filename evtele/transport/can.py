@@ -19,7 +19,6 @@ Identifiers, frame layout and the bus-time model are in ``interfaces/PROTOCOL.md
 
 from __future__ import annotations
 
-import functools
 import logging
 import shutil
 import tempfile
@@ -94,8 +93,8 @@ class CanEndpoint(Endpoint):
             self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=_NOTIFIER_TIMEOUT_S)
             tx_data, tx_fc = _SENDER_ADDR[self.sends]
             rx_data, rx_fc = _SENDER_ADDR[self.receives]
-            self._tx_stack = self._make_stack(txid=tx_data, rxid=tx_fc, role="tx")
-            self._rx_stack = self._make_stack(txid=rx_fc, rxid=rx_data, role="rx")
+            self._tx_stack = self._make_stack(txid=tx_data, rxid=tx_fc)
+            self._rx_stack = self._make_stack(txid=rx_fc, rxid=rx_data)
             self._ack_rx_id = _ACK_ID[self.sends]
             self._ack_tx_id = _ACK_ID[self.receives]
             self._tx_stack.start()
@@ -108,13 +107,13 @@ class CanEndpoint(Endpoint):
             self._close()
             raise
 
-    def _make_stack(self, *, txid: int, rxid: int, role: str) -> isotp.NotifierBasedCanStack:
+    def _make_stack(self, *, txid: int, rxid: int) -> isotp.NotifierBasedCanStack:
         address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
         return isotp.NotifierBasedCanStack(
             self.bus,
             self.notifier,
             address=address,
-            error_handler=functools.partial(self._on_isotp_error, role),
+            error_handler=self._on_isotp_error,
             params=self._can._isotp_params(),
         )
 
@@ -163,7 +162,7 @@ class CanEndpoint(Endpoint):
             _log.exception("%s: unexpected error while decoding an ack", self.side)
             self._transport.rejections.add("internal_error")
 
-    def _on_isotp_error(self, role: str, error: Exception) -> None:
+    def _on_isotp_error(self, error: Exception) -> None:
         self._transport.rejections.add(_ISOTP_REASONS.get(type(error).__name__, "isotp_other"))
 
     def _busy(self) -> bool:
