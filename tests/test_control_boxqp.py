@@ -63,7 +63,10 @@ def test_box_qp_is_optimal_against_kkt_and_projected_newton(n: int) -> None:
         Hs, gs = H / np.outer(scale, scale) / s, g / scale / s
         assert kkt_residual(Hs, gs, lo * scale, hi * scale, res.x * scale) < 1e-9
         ref = projected_newton(H, g, lo, hi)
-        f = lambda z: 0.5 * z @ H @ z + g @ z  # noqa: E731
+
+        def f(z, H=H, g=g):
+            return 0.5 * z @ H @ z + g @ z
+
         assert f(res.x) <= f(ref) + 1e-10 * (1 + abs(f(ref)))
         np.testing.assert_allclose(res.x, ref, atol=1e-7 * (1 + np.abs(ref).max()))
         n_active += int(res.clamped.sum())

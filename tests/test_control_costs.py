@@ -38,8 +38,11 @@ def test_vectorised_evaluation_equals_per_step(dense: bool) -> None:
     d = StageDerivatives.zeros(T + 5, 4, 2).head(T)
     c.derivatives_batch(0, xs, us, d)
     for t in range(T):
-        for got, want in zip((d.lx[t], d.lu[t], d.lxx[t], d.luu[t], d.lux[t]),
-                             c.stage_derivatives(t, xs[t], us[t])):
+        for got, want in zip(
+            (d.lx[t], d.lu[t], d.lxx[t], d.luu[t], d.lux[t]),
+            c.stage_derivatives(t, xs[t], us[t]),
+            strict=True,
+        ):
             np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
     vx, vxx = c.terminal_derivatives(T, xs[T])
     np.testing.assert_allclose(d.vx, vx, rtol=1e-13)
@@ -53,16 +56,27 @@ def test_derivatives_match_finite_differences() -> None:
     x, u = rng.standard_normal(4), rng.standard_normal(2)
     lx, lu, lxx, luu, _ = c.stage_derivatives(0, x, u)
     e = 1e-6
-    fd_x = np.array([(c.stage(0, x + e * v, u) - c.stage(0, x - e * v, u)) / (2 * e) for v in np.eye(4)])
-    fd_u = np.array([(c.stage(0, x, u + e * v) - c.stage(0, x, u - e * v)) / (2 * e) for v in np.eye(2)])
+    fd_x = np.array(
+        [(c.stage(0, x + e * v, u) - c.stage(0, x - e * v, u)) / (2 * e) for v in np.eye(4)]
+    )
+    fd_u = np.array(
+        [(c.stage(0, x, u + e * v) - c.stage(0, x, u - e * v)) / (2 * e) for v in np.eye(2)]
+    )
     np.testing.assert_allclose(lx, fd_x, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(lu, fd_u, rtol=1e-6, atol=1e-8)
-    fd_xx = np.array([(c.stage_derivatives(0, x + e * v, u)[0] - c.stage_derivatives(0, x - e * v, u)[0])
-                      / (2 * e) for v in np.eye(4)])
+    fd_xx = np.array(
+        [
+            (c.stage_derivatives(0, x + e * v, u)[0] - c.stage_derivatives(0, x - e * v, u)[0])
+            / (2 * e)
+            for v in np.eye(4)
+        ]
+    )
     np.testing.assert_allclose(lxx, fd_xx, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(luu, np.diag([1.0, 4.0]))
     vx, _ = c.terminal_derivatives(0, x)
-    fd_t = np.array([(c.terminal(0, x + e * v) - c.terminal(0, x - e * v)) / (2 * e) for v in np.eye(4)])
+    fd_t = np.array(
+        [(c.terminal(0, x + e * v) - c.terminal(0, x - e * v)) / (2 * e) for v in np.eye(4)]
+    )
     np.testing.assert_allclose(vx, fd_t, rtol=1e-6, atol=1e-8)
 
 
@@ -73,7 +87,11 @@ def test_derivatives_match_finite_differences() -> None:
         ({"R": [1.0, -1e-3]}, ConfigError, "R"),
         ({"Qf": -1.0}, ConfigError, "Qf"),
         ({"Qf": np.array([[1.0, 2.0], [2.0, 1.0]])}, DimensionError, "Qf"),
-        ({"Q": np.array([[1.0, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])}, ConfigError, "Q"),
+        (
+            {"Q": np.array([[1.0, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])},
+            ConfigError,
+            "Q",
+        ),
         ({"Q": np.diag([1.0, 1.0, 1.0, -1.0]) + 0.0}, ConfigError, "Q"),
         ({"R": [1.0, 2.0, 3.0], "u_ref": [0.0, 0.0]}, DimensionError, "R"),
         ({"x_ref": np.zeros((2, 2))}, DimensionError, "x_ref"),

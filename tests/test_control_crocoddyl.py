@@ -42,7 +42,8 @@ cs.addCost("x", crocoddyl.CostModelResidual(st, crocoddyl.ActivationModelWeighte
 dam = crocoddyl.DifferentialActionModelFreeFwdDynamics(st, act, cs)
 iam = crocoddyl.IntegratedActionModelEuler(dam, 0.01)
 iam.u_lb = -np.ones(6); iam.u_ub = np.ones(6)
-d = iam.createData(); iam.calc(d, np.zeros(12), np.zeros(6)); iam.calcDiff(d, np.zeros(12), np.zeros(6))
+d = iam.createData(); z12, z6 = np.zeros(12), np.zeros(6)
+iam.calc(d, z12, z6); iam.calcDiff(d, z12, z6)
 p = crocoddyl.ShootingProblem(np.zeros(12), [iam] * 3, iam)
 for S in (crocoddyl.SolverFDDP, crocoddyl.SolverBoxFDDP):
     S(p).solve([np.zeros(12)] * 4, [np.zeros(6)] * 3, 2, True)
@@ -56,7 +57,9 @@ def _crocoddyl_pieces_run() -> None:
         [sys.executable, "-c", _SMOKE], capture_output=True, text=True, timeout=120
     )
     if proc.returncode != 0 or "ok" not in proc.stdout:
-        pytest.skip(f"crocoddyl pieces do not run here (rc={proc.returncode}): {proc.stderr[-300:]}")
+        pytest.skip(
+            f"crocoddyl pieces do not run here (rc={proc.returncode}): {proc.stderr[-300:]}"
+        )
 
 
 def _crocoddyl_problem(robot, x0, T, Q, R, Qf, x_ref, with_limits):

@@ -14,10 +14,16 @@ from evtele.robot import load_robot
 
 @pytest.mark.parametrize(
     ("name", "integrator", "limits"),
-    [("two_link_arm", "euler", None), ("ur5", "euler", "urdf"), ("two_link_arm", "rk4", [0.5, 0.5])],
+    [
+        ("two_link_arm", "euler", None),
+        ("ur5", "euler", "urdf"),
+        ("two_link_arm", "rk4", [0.5, 0.5]),
+    ],
 )
 def test_rollout_and_jacobians_match_the_robot_model(name, integrator, limits) -> None:
-    robot = load_robot(name, integrator=integrator, u_max=None if limits in (None, "urdf") else limits)
+    robot = load_robot(
+        name, integrator=integrator, u_max=None if limits in (None, "urdf") else limits
+    )
     td = TrajectoryDynamics(robot)
     assert td.fast == (integrator == "euler")
     rng = np.random.default_rng(0)

@@ -184,7 +184,13 @@ class _SoftCost(Cost):
 
     def stage_derivatives(self, k, x, u):
         th = np.tanh(10 * u)
-        return (np.zeros(4), 1e-2 * th, np.zeros((4, 4)), np.diag(0.1 * (1 - th**2)), np.zeros((2, 4)))
+        return (
+            np.zeros(4),
+            1e-2 * th,
+            np.zeros((4, 4)),
+            np.diag(0.1 * (1 - th**2)),
+            np.zeros((2, 4)),
+        )
 
     def terminal_derivatives(self, k, x):
         return 2e3 * (x - self.xg), 2e3 * np.eye(4)

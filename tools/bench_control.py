@@ -9,10 +9,11 @@ Problems (the same as tests/test_control_crocoddyl.py):
   Crocoddyl 3.2.1's FreeFwdDynamics ignores it under pin 4.1.0.
 
 Both solvers start from the same zero-torque rollout and run to the same
-accuracy (see TH_STOP / SETTINGS); solver objects are built outside the timing. Each timing is the best of ``--repeat`` runs (the machine is
-shared). Also reported: numba compile time (fresh cache, in a subprocess) and
-cached load time, ``policy_cost`` at T = 2000, a warm vs a cold replan, and the
-closed-loop paper episode. The last line is one JSON object.
+accuracy (see TH_STOP / SETTINGS); solver objects are built outside the timing.
+Each timing is the best of ``--repeat`` runs (the machine is shared). Also
+reported: numba compile time (fresh cache, in a subprocess) and cached load
+time, ``policy_cost`` at T = 2000, a warm vs a cold replan, and the closed-loop
+paper episode. The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -28,7 +29,14 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from evtele.control import ILQGController, ILQGSettings, ILQGSolver, QuadraticCost, paper_arm_cost, policy_cost
+from evtele.control import (
+    ILQGController,
+    ILQGSettings,
+    ILQGSolver,
+    QuadraticCost,
+    paper_arm_cost,
+    policy_cost,
+)
 from evtele.robot import load_robot
 
 # Both solvers run to the same accuracy (cost to ~1e-12 relative): Crocoddyl's
@@ -45,21 +53,41 @@ def _croc_problem(crocoddyl, robot, x0, T, Q, R, Qf, x_ref, with_limits):
     state = crocoddyl.StateMultibody(robot.model)
     act = crocoddyl.ActuationModelFull(state)
     run = crocoddyl.CostModelSum(state, nu)
-    run.addCost("u", crocoddyl.CostModelResidual(
-        state, crocoddyl.ActivationModelWeightedQuad(2.0 * R / dt),
-        crocoddyl.ResidualModelControl(state, nu)), 1.0)
+    run.addCost(
+        "u",
+        crocoddyl.CostModelResidual(
+            state,
+            crocoddyl.ActivationModelWeightedQuad(2.0 * R / dt),
+            crocoddyl.ResidualModelControl(state, nu),
+        ),
+        1.0,
+    )
     if np.any(Q):
-        run.addCost("x", crocoddyl.CostModelResidual(
-            state, crocoddyl.ActivationModelWeightedQuad(2.0 * Q / dt),
-            crocoddyl.ResidualModelState(state, x_ref, nu)), 1.0)
+        run.addCost(
+            "x",
+            crocoddyl.CostModelResidual(
+                state,
+                crocoddyl.ActivationModelWeightedQuad(2.0 * Q / dt),
+                crocoddyl.ResidualModelState(state, x_ref, nu),
+            ),
+            1.0,
+        )
     term = crocoddyl.CostModelSum(state, nu)
-    term.addCost("x", crocoddyl.CostModelResidual(
-        state, crocoddyl.ActivationModelWeightedQuad(2.0 * Qf),
-        crocoddyl.ResidualModelState(state, x_ref, nu)), 1.0)
+    term.addCost(
+        "x",
+        crocoddyl.CostModelResidual(
+            state,
+            crocoddyl.ActivationModelWeightedQuad(2.0 * Qf),
+            crocoddyl.ResidualModelState(state, x_ref, nu),
+        ),
+        1.0,
+    )
     m_run = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, run), dt)
+        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, run), dt
+    )
     m_term = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, term), 0.0)
+        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, term), 0.0
+    )
     if with_limits:
         m_run.u_lb = robot.u_min.copy()
         m_run.u_ub = robot.u_max.copy()
@@ -79,7 +107,7 @@ def _compile_time() -> float:
     """Seconds to import and JIT the kernels with an empty numba cache (fresh process)."""
     code = (
         "import time, numpy as np; t=time.perf_counter();"
-        "from evtele.robot import load_robot; from evtele.control import ILQGSolver, paper_arm_cost;"
+        "from evtele.robot import load_robot; from evtele.control import ILQGSolver;"
         "r=load_robot('ur5'); from evtele.control import QuadraticCost;"
         "c=QuadraticCost(0.0, np.full(6, 1e-4), 1e4, np.full(12, 1.0));"
         "ILQGSolver(r, c).solve(np.zeros(12), 20);"
@@ -87,10 +115,12 @@ def _compile_time() -> float:
     )
     with tempfile.TemporaryDirectory() as d:
         env = dict(os.environ, NUMBA_CACHE_DIR=d)
-        fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                               text=True, check=True)
-        warm = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                              text=True, check=True)
+        fresh = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
+        warm = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
     return float(fresh.stdout.strip()), float(warm.stdout.strip())
 
 
@@ -121,8 +151,10 @@ def main() -> None:
     out: dict[str, float | int] = {}
     compile_s, load_s = _compile_time()
     out["numba_first_run_s"], out["numba_cached_run_s"] = compile_s, load_s
-    print(f"numba: first process with an empty cache {compile_s:.2f} s (import + compile + "
-          f"tiny solve), with the cache {load_s:.2f} s")
+    print(
+        f"numba: first process with an empty cache {compile_s:.2f} s (import + compile + "
+        f"tiny solve), with the cache {load_s:.2f} s"
+    )
 
     # ------------------------------------------------------------- arm
     arm = load_robot("two_link_arm")
@@ -131,8 +163,17 @@ def main() -> None:
     solver = ILQGSolver(arm, cost, SETTINGS)
     solver.solve(X0_ARM, T)
     t_ev, res = _best(lambda: solver.solve(X0_ARM, T), args.repeat)
-    prob = _croc_problem(crocoddyl, arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4),
-                         np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False)
+    prob = _croc_problem(
+        crocoddyl,
+        arm,
+        X0_ARM,
+        T,
+        np.zeros(4),
+        np.full(2, 1e-4),
+        np.array([1e4, 1e4, 1e3, 1e3]),
+        XG_ARM,
+        False,
+    )
     us0 = [np.zeros(2)] * T
     xs0 = prob.rollout(us0)
     s_fddp = crocoddyl.SolverFDDP(prob)
@@ -154,20 +195,26 @@ def main() -> None:
     out["arm_crocoddyl_nthreads"] = int(nthreads)
     out["arm_per_iter_ratio_vs_1thread"] = (t_ev / it_ev) / (t_cr1 / s_arm1.iter)
     out.update(
-        arm_evtele_iterations=it_ev, arm_crocoddyl_iterations=it_cr,
-        arm_evtele_total_s=t_ev, arm_crocoddyl_total_s=t_cr,
-        arm_evtele_per_iter_ms=1e3 * t_ev / it_ev, arm_crocoddyl_per_iter_ms=1e3 * t_cr / it_cr,
-        arm_per_iter_ratio=(t_ev / it_ev) / (t_cr / it_cr), arm_total_ratio=t_ev / t_cr,
+        arm_evtele_iterations=it_ev,
+        arm_crocoddyl_iterations=it_cr,
+        arm_evtele_total_s=t_ev,
+        arm_crocoddyl_total_s=t_cr,
+        arm_evtele_per_iter_ms=1e3 * t_ev / it_ev,
+        arm_crocoddyl_per_iter_ms=1e3 * t_cr / it_cr,
+        arm_per_iter_ratio=(t_ev / it_ev) / (t_cr / it_cr),
+        arm_total_ratio=t_ev / t_cr,
         arm_cost_rel_diff=abs(res.cost - s_arm.cost) / abs(s_arm.cost),
     )
     tm = res.timings
-    print(f"arm T={T}: evtele {it_ev} it, {1e3 * t_ev:.1f} ms ({1e3 * t_ev / it_ev:.2f} ms/it; "
-          f"forward+jacobians {1e3 * tm.forward_s:.1f}, backward {1e3 * tm.backward_s:.1f}, "
-          f"cost derivatives {1e3 * tm.derivatives_s:.1f} ms) | crocoddyl FDDP {it_cr} it, "
-          f"{1e3 * t_cr:.1f} ms ({1e3 * t_cr / it_cr:.2f} ms/it, {nthreads} threads; "
-          f"{1e3 * t_cr1 / s_arm1.iter:.2f} ms/it on 1 thread) | ratio per it "
-          f"{out['arm_per_iter_ratio']:.2f}, total {out['arm_total_ratio']:.2f} | cost "
-          f"{res.cost:.12e} vs {s_arm.cost:.12e}")
+    print(
+        f"arm T={T}: evtele {it_ev} it, {1e3 * t_ev:.1f} ms ({1e3 * t_ev / it_ev:.2f} ms/it; "
+        f"forward+jacobians {1e3 * tm.forward_s:.1f}, backward {1e3 * tm.backward_s:.1f}, "
+        f"cost derivatives {1e3 * tm.derivatives_s:.1f} ms) | crocoddyl FDDP {it_cr} it, "
+        f"{1e3 * t_cr:.1f} ms ({1e3 * t_cr / it_cr:.2f} ms/it, {nthreads} threads; "
+        f"{1e3 * t_cr1 / s_arm1.iter:.2f} ms/it on 1 thread) | ratio per it "
+        f"{out['arm_per_iter_ratio']:.2f}, total {out['arm_total_ratio']:.2f} | cost "
+        f"{res.cost:.12e} vs {s_arm.cost:.12e}"
+    )
 
     t_pc, _ = _best(lambda: policy_cost(res.policy, arm, cost, 0, X0_ARM, T), args.repeat)
     out["policy_cost_T2000_ms"] = 1e3 * t_pc
@@ -180,10 +227,16 @@ def main() -> None:
         x = arm.step(x, res.policy(k, x)) + rng.normal(0.0, 2e-4, 4)
     t_w, warm = _best(lambda: solver.solve(x, T - 100, 100, warm_start=res.policy), args.repeat)
     t_c, cold = _best(lambda: solver.solve(x, T - 100, 100), args.repeat)
-    out.update(replan_warm_iterations=warm.iterations, replan_cold_iterations=cold.iterations,
-               replan_warm_ms=1e3 * t_w, replan_cold_ms=1e3 * t_c)
-    print(f"replan at k=100: warm {warm.iterations} it {1e3 * t_w:.1f} ms, cold {cold.iterations} "
-          f"it {1e3 * t_c:.1f} ms, costs {warm.cost:.10e} / {cold.cost:.10e}")
+    out.update(
+        replan_warm_iterations=warm.iterations,
+        replan_cold_iterations=cold.iterations,
+        replan_warm_ms=1e3 * t_w,
+        replan_cold_ms=1e3 * t_c,
+    )
+    print(
+        f"replan at k=100: warm {warm.iterations} it {1e3 * t_w:.1f} ms, cold {cold.iterations} "
+        f"it {1e3 * t_c:.1f} ms, costs {warm.cost:.10e} / {cold.cost:.10e}"
+    )
 
     t_ep, _ = _best(_episode_time, max(1, args.repeat // 2))
     out["episode_s"] = t_ep
@@ -214,8 +267,10 @@ def main() -> None:
 
     t_cr5, sc5 = _best(croc_ur5, args.repeat)
     out.update(
-        ur5_evtele_iterations=r5.iterations, ur5_crocoddyl_iterations=sc5.iter,
-        ur5_evtele_total_s=t_ev5, ur5_crocoddyl_total_s=t_cr5,
+        ur5_evtele_iterations=r5.iterations,
+        ur5_crocoddyl_iterations=sc5.iter,
+        ur5_evtele_total_s=t_ev5,
+        ur5_crocoddyl_total_s=t_cr5,
         ur5_evtele_per_iter_ms=1e3 * t_ev5 / r5.iterations,
         ur5_crocoddyl_per_iter_ms=1e3 * t_cr5 / sc5.iter,
         ur5_per_iter_ratio=(t_ev5 / r5.iterations) / (t_cr5 / sc5.iter),
@@ -223,11 +278,13 @@ def main() -> None:
         ur5_cost_rel_diff=abs(r5.cost - sc5.cost) / abs(sc5.cost),
         ur5_qp_solves=r5.qp_solves,
     )
-    print(f"ur5 T={T5} (limits): evtele {r5.iterations} it, {1e3 * t_ev5:.1f} ms "
-          f"({1e3 * t_ev5 / r5.iterations:.2f} ms/it, {r5.qp_solves} box QPs in "
-          f"{1e3 * r5.timings.qp_s:.1f} ms) | crocoddyl BoxFDDP {sc5.iter} it, {1e3 * t_cr5:.1f} ms "
-          f"({1e3 * t_cr5 / sc5.iter:.2f} ms/it) | ratio per it {out['ur5_per_iter_ratio']:.2f}, "
-          f"total {out['ur5_total_ratio']:.2f} | cost {r5.cost:.12e} vs {sc5.cost:.12e}")
+    print(
+        f"ur5 T={T5} (limits): evtele {r5.iterations} it, {1e3 * t_ev5:.1f} ms "
+        f"({1e3 * t_ev5 / r5.iterations:.2f} ms/it, {r5.qp_solves} box QPs in "
+        f"{1e3 * r5.timings.qp_s:.1f} ms) | crocoddyl BoxFDDP {sc5.iter} it, {1e3 * t_cr5:.1f} ms "
+        f"({1e3 * t_cr5 / sc5.iter:.2f} ms/it) | ratio per it {out['ur5_per_iter_ratio']:.2f}, "
+        f"total {out['ur5_total_ratio']:.2f} | cost {r5.cost:.12e} vs {sc5.cost:.12e}"
+    )
     print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in out.items()}))
 
 

@@ -139,7 +139,9 @@ def _chol_solve_neg_mat(L, B, out, col):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def knot_q(t, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, Qx, Qu, Qxx, Quu, Qux, VA, VB):  # pragma: no cover
+def knot_q(
+    t, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, Qx, Qu, Qxx, Quu, Qux, VA, VB
+):  # pragma: no cover
     """Quadratic model of ``Q = g + V'(f)`` at knot ``t`` (Tassa et al.'s ``Q`` terms).
 
     ``Qx = lx + A^T Vx'``, ``Qu = lu + B^T Vx'``, ``Qxx = lxx + A^T Vxx' A``,
@@ -241,8 +243,34 @@ def finish_knot(t, k, K, Qx, Qu, Qxx, Quu, Qux, Vx, Vxx, dV, xreg):  # pragma: n
 
 @njit(cache=True)
 def backward_sweep(
-    t_start, mu, xreg, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx, k, K, us, lohi, has_limits,
-    Qx, Qu, Qxx, Quu, Qux, Hreg, L, VA, VB, col, dV,
+    t_start,
+    mu,
+    xreg,
+    Fx,
+    Fu,
+    lx,
+    lu,
+    lxx,
+    luu,
+    lux,
+    Vx,
+    Vxx,
+    k,
+    K,
+    us,
+    lohi,
+    has_limits,
+    Qx,
+    Qu,
+    Qxx,
+    Quu,
+    Qux,
+    Hreg,
+    L,
+    VA,
+    VB,
+    col,
+    dV,
 ):  # pragma: no cover - compiled
     """Riccati recursion of iLQG from knot ``t_start`` down to 0 (eq. (10)'s ``F_k``).
 

@@ -125,14 +125,17 @@ class BoxQP:
             raise SolverError(f"box QP bounds are empty: lower {lower} > upper {upper}")
         kkt, iters, polished = self._solve_inplace(H, g, lower, upper)
         return BoxQPResult(
-            x=self._x.copy(), clamped=self._clamped_buf.copy(), kkt=kkt, qp_iterations=iters,
+            x=self._x.copy(),
+            clamped=self._clamped_buf.copy(),
+            kkt=kkt,
+            qp_iterations=iters,
             polished=polished,
         )
 
     def _solve_inplace(
         self, H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray
     ) -> tuple[float, int, bool]:
-        """Solve into ``self._x`` / ``self._clamped_buf``; returns ``(kkt, iterations, polished)``."""
+        """Solve into ``self._x``, ``self._clamped_buf``; -> ``(kkt, iterations, polished)``."""
         n = self.n
         # Scale to O(1): x = D y with D = diag(H)^-1/2 (unit diagonal), then the
         # objective by max(1, |D g|). The minimiser maps back exactly, and the
@@ -169,7 +172,9 @@ class BoxQP:
         kern.box_unscale(y, D, lower, upper, lo_s, clamped, self._x)
         return float(kkt), int(res.info.iter), bool(polished)
 
-    def free_gain(self, H: np.ndarray, Qux: np.ndarray, clamped: np.ndarray, out: np.ndarray) -> None:
+    def free_gain(
+        self, H: np.ndarray, Qux: np.ndarray, clamped: np.ndarray, out: np.ndarray
+    ) -> None:
         """Feedback gain on the free controls only: ``out_f = -H_ff^-1 Qux_f``, ``out_c = 0``.
 
         ``H [n, n]``, ``Qux [n, nx]``, ``clamped [n]`` bool; writes ``out [n, nx]``.

@@ -107,7 +107,8 @@ class ILQGController(Controller):
             us_init = self._us_init[k : k + M]
             if us_init.shape[0] != M:
                 raise DimensionError(
-                    f"us_init covers {self._us_init.shape[0]} steps; it must cover k_end={self.k_end}"
+                    f"us_init covers {self._us_init.shape[0]} steps; it must reach "
+                    f"k_end={self.k_end}"
                 )
         result = self.solver.solve(x, M, k, warm_start=warm, us_init=us_init)
         self.last_result = result

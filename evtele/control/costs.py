@@ -166,7 +166,8 @@ def _weight_matrix(w: np.ndarray | list[float] | float, n: int, name: str) -> np
     eig_min = float(np.linalg.eigvalsh(a).min()) if n else 0.0
     if eig_min < -1e-12 * max(1.0, np.abs(a).max()):
         raise ConfigError(
-            f"{name} has a negative eigenvalue ({eig_min:.3g}); weights must be positive semidefinite"
+            f"{name} has a negative eigenvalue ({eig_min:.3g}); weights must be positive "
+            f"semidefinite"
         )
     return a
 
@@ -201,7 +202,9 @@ class QuadraticCost(Cost):
         elif R_a.ndim >= 1:
             nu = int(R_a.shape[0])
         else:
-            raise DimensionError("R is a scalar and u_ref is not given; give R as (nu,) or pass u_ref")
+            raise DimensionError(
+                "R is a scalar and u_ref is not given; give R as (nu,) or pass u_ref"
+            )
         if nu <= 0:
             raise DimensionError(f"u_ref has shape {np.asarray(u_ref).shape}; give it as (nu,)")
         self.nx, self.nu = nx, nu

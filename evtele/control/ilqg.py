@@ -105,8 +105,15 @@ class ILQGSettings:
     def __post_init__(self) -> None:
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 0:
             raise ConfigError(f"max_iterations={self.max_iterations!r} must be an integer >= 0")
-        for name in ("tol_grad", "tol_cost_rel", "reg_init", "reg_min", "reg_state",
-                     "accept_ratio", "qp_eps_abs"):
+        for name in (
+            "tol_grad",
+            "tol_cost_rel",
+            "reg_init",
+            "reg_min",
+            "reg_state",
+            "accept_ratio",
+            "qp_eps_abs",
+        ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name}={v!r} must be a finite number >= 0")
@@ -215,7 +222,9 @@ class ILQGSolver:
     horizon allocates nothing.
     """
 
-    def __init__(self, robot: DynamicsModel, cost: Cost, settings: ILQGSettings | None = None) -> None:
+    def __init__(
+        self, robot: DynamicsModel, cost: Cost, settings: ILQGSettings | None = None
+    ) -> None:
         if getattr(cost, "nx", robot.nx) != robot.nx or getattr(cost, "nu", robot.nu) != robot.nu:
             raise DimensionError(
                 f"cost is for nx={cost.nx}, nu={cost.nu} but the robot has nx={robot.nx}, "
@@ -289,8 +298,9 @@ class ILQGSolver:
         cur, trial = 0, 1
         xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
         t_fw = time.perf_counter()
-        ok = td.rollout(x0, F0, r0, xs, us, ws.Fx[cur][:T] if fuse else None,
-                        ws.Fu[cur][:T] if fuse else None)
+        ok = td.rollout(
+            x0, F0, r0, xs, us, ws.Fx[cur][:T] if fuse else None, ws.Fu[cur][:T] if fuse else None
+        )
         forward_s = time.perf_counter() - t_fw
         if not ok:
             raise SolverError("the initial rollout diverged; give a better initial guess")
@@ -442,8 +452,15 @@ class ILQGSolver:
 
     # ------------------------------------------------------------ backward
     def _backward(
-        self, ws: _Workspace, T: int, mu: float, xreg: float, Fx: np.ndarray, Fu: np.ndarray,
-        d: StageDerivatives, us: np.ndarray,
+        self,
+        ws: _Workspace,
+        T: int,
+        mu: float,
+        xreg: float,
+        Fx: np.ndarray,
+        Fu: np.ndarray,
+        d: StageDerivatives,
+        us: np.ndarray,
     ) -> tuple[bool, int, float]:
         """One Riccati sweep with box QPs where needed. Returns ``(ok, qp_solves, qp_time)``."""
         lohi = self.dynamics.lohi
@@ -457,9 +474,34 @@ class ILQGSolver:
         nqp, tq = 0, 0.0
         while t >= 0:
             code, t = kern.backward_sweep(
-                t, mu, xreg, Fx, Fu, d.lx, d.lu, d.lxx, d.luu, d.lux, Vx, Vxx, k, K, us, lohi,
-                has_limits, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, ws.Hreg, ws.L, ws.VA, ws.VB,
-                ws.col, ws.dV,
+                t,
+                mu,
+                xreg,
+                Fx,
+                Fu,
+                d.lx,
+                d.lu,
+                d.lxx,
+                d.luu,
+                d.lux,
+                Vx,
+                Vxx,
+                k,
+                K,
+                us,
+                lohi,
+                has_limits,
+                ws.Qx,
+                ws.Qu,
+                ws.Qxx,
+                ws.Quu,
+                ws.Qux,
+                ws.Hreg,
+                ws.L,
+                ws.VA,
+                ws.VB,
+                ws.col,
+                ws.dV,
             )
             if code == kern.SWEEP_DONE:
                 break
@@ -474,9 +516,7 @@ class ILQGSolver:
             qp._solve_inplace(ws.Hreg, ws.Qu, lohi[0] - us[t], lohi[1] - us[t])
             k[t] = qp._x
             qp.free_gain(ws.Hreg, ws.Qux, qp._clamped_buf, K[t])
-            kern.finish_knot(
-                t, k, K, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, Vx, Vxx, ws.dV, xreg
-            )
+            kern.finish_knot(t, k, K, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, Vx, Vxx, ws.dV, xreg)
             tq += time.perf_counter() - t0
             nqp += 1
             t -= 1

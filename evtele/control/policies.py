@@ -55,7 +55,9 @@ class PolicyStepError(EvteleError, ValueError):
     """A policy was evaluated at a step before the one it was computed at."""
 
 
-def _limits(u_min: np.ndarray | None, u_max: np.ndarray | None, nu: int) -> tuple[np.ndarray, np.ndarray]:
+def _limits(
+    u_min: np.ndarray | None, u_max: np.ndarray | None, nu: int
+) -> tuple[np.ndarray, np.ndarray]:
     lo = np.full(nu, -np.inf) if u_min is None else np.asarray(u_min, dtype=float).copy()
     hi = np.full(nu, np.inf) if u_max is None else np.asarray(u_max, dtype=float).copy()
     if lo.shape != (nu,):
@@ -83,8 +85,9 @@ class Policy(ABC):
     affine terms at ``i`` and clips to ``[u_min, u_max]``.
     """
 
-    def __init__(self, k0: int, horizon: int, nu: int, u_min: np.ndarray | None,
-                 u_max: np.ndarray | None) -> None:
+    def __init__(
+        self, k0: int, horizon: int, nu: int, u_min: np.ndarray | None, u_max: np.ndarray | None
+    ) -> None:
         if int(k0) != k0 or k0 < 0:
             raise DimensionError(f"k0={k0!r} must be a step index >= 0")
         if int(horizon) != horizon or horizon <= 0:
@@ -127,9 +130,7 @@ class Policy(ABC):
     def affine_terms(self, i: int) -> tuple[np.ndarray | None, np.ndarray]:
         """``(F_i [nu, nx] or None, r_i [nu])`` at row ``i`` (``None``: no feedback)."""
 
-    def affine_rows(
-        self, k: int, n: int, nx: int, F_out: np.ndarray, r_out: np.ndarray
-    ) -> None:
+    def affine_rows(self, k: int, n: int, nx: int, F_out: np.ndarray, r_out: np.ndarray) -> None:
         """Fill ``F_out [n, nu, nx]``, ``r_out [n, nu]`` with the terms for steps ``k .. k+n-1``.
 
         The vectorised form of :meth:`affine_terms` used by rollouts. Default:
@@ -157,8 +158,13 @@ def _fill_rows(src: np.ndarray, i0: int, n: int, out: np.ndarray) -> None:
 class OpenLoopPolicy(Policy):
     """Open-loop input trajectory ``u_k = r_k`` (eq. (7)); ``r [M, nu]``."""
 
-    def __init__(self, k0: int, r: np.ndarray, u_min: np.ndarray | None = None,
-                 u_max: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        k0: int,
+        r: np.ndarray,
+        u_min: np.ndarray | None = None,
+        u_max: np.ndarray | None = None,
+    ) -> None:
         r_a = np.asarray(r, dtype=float)
         if r_a.ndim != 2:
             raise DimensionError(f"r has shape {r_a.shape}; give the inputs as [M, nu]")
@@ -180,8 +186,14 @@ class AffinePolicy(Policy):
     ``u = u_bar + K (x - x_bar)``: ``F = K``, ``r = u_bar - K x_bar``.
     """
 
-    def __init__(self, k0: int, F: np.ndarray, r: np.ndarray, u_min: np.ndarray | None = None,
-                 u_max: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        k0: int,
+        F: np.ndarray,
+        r: np.ndarray,
+        u_min: np.ndarray | None = None,
+        u_max: np.ndarray | None = None,
+    ) -> None:
         F_a = np.asarray(F, dtype=float)
         r_a = np.asarray(r, dtype=float)
         if F_a.ndim != 3:
@@ -217,14 +229,22 @@ class LQRPolicy(AffinePolicy):
     on the wire like any affine policy.
     """
 
-    def __init__(self, F: np.ndarray, r: np.ndarray | None = None, k0: int = 0,
-                 u_min: np.ndarray | None = None, u_max: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        F: np.ndarray,
+        r: np.ndarray | None = None,
+        k0: int = 0,
+        u_min: np.ndarray | None = None,
+        u_max: np.ndarray | None = None,
+    ) -> None:
         F_a = np.asarray(F, dtype=float)
         if F_a.ndim != 2:
             raise DimensionError(f"F has shape {F_a.shape}; give the LQR gain as [nu, nx]")
         r_a = np.zeros(F_a.shape[0]) if r is None else np.asarray(r, dtype=float)
         if r_a.shape != (F_a.shape[0],):
-            raise DimensionError(f"r has shape {r_a.shape}; give the offset as [nu] = ({F_a.shape[0]},)")
+            raise DimensionError(
+                f"r has shape {r_a.shape}; give the offset as [nu] = ({F_a.shape[0]},)"
+            )
         super().__init__(k0, F_a[None], r_a[None], u_min, u_max)
 
     @property
@@ -274,7 +294,12 @@ def _rollout(
 
 
 def _rollout_slow(
-    policy: Policy, robot: DynamicsModel, k: int, x: np.ndarray, n: int, xs: np.ndarray,
+    policy: Policy,
+    robot: DynamicsModel,
+    k: int,
+    x: np.ndarray,
+    n: int,
+    xs: np.ndarray,
     us: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     xs[0] = x
