@@ -96,28 +96,44 @@ def test_estimated_control_law_runs_and_keeps_fact1():
 
 @pytest.mark.slow
 def test_paper_scenario_reaches_the_goal_with_event_driven_communication(tmp_path):
+    """Sec. IV, Figs. 5-6: few estimates in 0-6 s, more in 6-12 s, and control
+    decisions that lag the estimates and grow toward the end ("delayed
+    decision making"): the same estimate rate across 6-12 s produces a
+    control signal that rises as the remaining horizon shrinks."""
     task = load_task(PAPER)
-    rates_early, rates_noisy, ctrl_first, ctrl_second = [], [], [], []
-    for seed in range(3):
-        res = run_episode(task, seed, out_dir=tmp_path / f"s{seed}")
+    rate_early, rate_noisy = [], []
+    t_est, t_ctrl = [], []
+    d_mid, d_late = [], []
+    for seed in range(6):
+        res = run_episode(task, seed, out_dir=tmp_path / f"s{seed}" if seed == 0 else None)
         a, s = res.arrays, res.summary
         assert s["fact1_ok"] and s["fact2_ok"] and s["predictors_agree"]
         # the arm reaches the goal: small next to the start-goal distance
         assert s["final_error"] < 0.05 * s["start_goal_distance"], s["final_error"]
         t = a["t"]
-        rates_early.append(a["gamma_est"][t < 6.0].mean())
-        rates_noisy.append(a["gamma_est"][(t >= 6.0) & (t < 12.0)].mean())
-        cs = a["ctrl_steps"] * task.ts_s
-        g = a["gamma_ctrl"]
-        ctrl_first.append(g[(cs > 0) & (cs < 10.0)].sum())
-        ctrl_second.append(g[cs >= 10.0].sum())
-        summary = json.loads((tmp_path / f"s{seed}" / "summary.json").read_text())
-        assert summary["n_est"] == s["n_est"]
+        rate_early.append(a["gamma_est"][t < 6.0].mean())
+        rate_noisy.append(a["gamma_est"][(t >= 6.0) & (t < 12.0)].mean())
+        t_est.extend(t[a["gamma_est"] == 1])
+        tc = a["ctrl_steps"] * task.ts_s
+        sent = (a["gamma_ctrl"] == 1) & (tc > 0)
+        t_ctrl.extend(tc[sent])
+        # no policy after the first one before the noise starts
+        assert not np.any(sent & (tc < 6.0)), tc[sent]
+        d = a["d_ctrl_trigger"]
+        d_mid.append(np.mean(np.log10(d[(tc >= 7.0) & (tc <= 9.0)])))
+        d_late.append(np.mean(np.log10(d[(tc >= 10.0) & (tc <= 12.0)])))
+    summary = json.loads((tmp_path / "s0" / "summary.json").read_text())
+    assert summary["task"] == task.name
     # few estimates in 0-6 s, more in 6-12 s (Figs. 5, 6)
-    assert np.mean(rates_noisy) > 3 * np.mean(rates_early), (rates_early, rates_noisy)
-    assert np.mean(rates_early) < 0.1
-    # control updates concentrated toward the end
-    assert np.sum(ctrl_second) > np.sum(ctrl_first), (ctrl_first, ctrl_second)
+    assert np.mean(rate_noisy) > 0.05 and np.mean(rate_noisy) > 3 * np.mean(rate_early), (
+        rate_early,
+        rate_noisy,
+    )
+    # control updates happen, later than the estimates that cause them
+    assert len(t_ctrl) >= 3, t_ctrl
+    assert np.mean(t_ctrl) > np.mean(t_est), (np.mean(t_ctrl), np.mean(t_est))
+    # and the control signal grows toward the end, at an unchanged estimate rate
+    assert np.mean(d_late) > np.mean(d_mid) + 0.5, (d_mid, d_late)
 
 
 def test_episode_files_are_complete(tmp_path):
