@@ -124,6 +124,41 @@ def _compile_time() -> float:
     return float(fresh.stdout.strip()), float(warm.stdout.strip())
 
 
+def _numpy_backward(Fx, Fu, d, mu):
+    """The same Riccati sweep as the compiled kernel, as a plain per-knot numpy loop."""
+    T = Fx.shape[0]
+    Vx, Vxx = d.vx.copy(), d.vxx.copy()
+    nu = Fu.shape[2]
+    eye = np.eye(nu)
+    for t in range(T - 1, -1, -1):
+        A, B = Fx[t], Fu[t]
+        Qx = d.lx[t] + A.T @ Vx
+        Qu = d.lu[t] + B.T @ Vx
+        VA, VB = Vxx @ A, Vxx @ B
+        Qxx = d.lxx[t] + A.T @ VA
+        Quu = d.luu[t] + B.T @ VB
+        Qux = d.lux[t] + B.T @ VA
+        L = np.linalg.cholesky(Quu + mu * eye)
+        k = -np.linalg.solve(L.T, np.linalg.solve(L, Qu))
+        K = -np.linalg.solve(L.T, np.linalg.solve(L, Qux))
+        Vx = Qx + K.T @ (Quu @ k + Qu) + Qux.T @ k
+        Vxx = Qxx + K.T @ (Quu @ K + Qux) + Qux.T @ K
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    return Vx
+
+
+def _backward_compare(solver, T, repeat):
+    """Time one backward pass at the solver's last nominal: compiled kernel vs numpy loop."""
+    ws = solver._ws
+    Fx, Fu, d = ws.Fx[0][:T], ws.Fu[0][:T], ws.derivs.head(T)
+    us = ws.us[0][:T]
+    t_nb, _ = _best(lambda: solver._backward(ws, T, 0.0, 0.0, Fx, Fu, d, us), repeat)
+    t_np, Vx0 = _best(lambda: _numpy_backward(Fx, Fu, d, 0.0), max(1, repeat // 2))
+    solver._backward(ws, T, 0.0, 0.0, Fx, Fu, d, us)
+    assert np.allclose(Vx0, ws.Vx[0], rtol=1e-8, atol=1e-12)
+    return t_nb, t_np
+
+
 def _episode_time() -> float:
     robot = load_robot("two_link_arm")
     K = 2000
@@ -214,6 +249,13 @@ def main() -> None:
         f"{1e3 * t_cr1 / s_arm1.iter:.2f} ms/it on 1 thread) | ratio per it "
         f"{out['arm_per_iter_ratio']:.2f}, total {out['arm_total_ratio']:.2f} | cost "
         f"{res.cost:.12e} vs {s_arm.cost:.12e}"
+    )
+
+    t_nb, t_np = _backward_compare(solver, T, args.repeat)
+    out.update(backward_numba_ms=1e3 * t_nb, backward_numpy_loop_ms=1e3 * t_np)
+    print(
+        f"one backward pass, arm T={T}: compiled {1e3 * t_nb:.2f} ms, per-knot numpy loop "
+        f"{1e3 * t_np:.1f} ms ({t_np / t_nb:.0f}x)"
     )
 
     t_pc, _ = _best(lambda: policy_cost(res.policy, arm, cost, 0, X0_ARM, T), args.repeat)
