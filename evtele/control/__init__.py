@@ -6,6 +6,7 @@ Public names are re-exported here; see each module for the maths.
 from evtele.control.boxqp import BoxQP, BoxQPResult, kkt_residual
 from evtele.control.controller import Controller, ILQGController, LQRController
 from evtele.control.costs import Cost, QuadraticCost, StageDerivatives, paper_arm_cost
+from evtele.control.dynamics import DynamicsModel, TrajectoryDynamics, trajectory_dynamics
 from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings
 from evtele.control.lqr import dare_gain, linearize_at
 from evtele.control.policies import (
@@ -42,4 +43,7 @@ __all__ = [
     "BoxQP",
     "BoxQPResult",
     "kkt_residual",
+    "DynamicsModel",
+    "TrajectoryDynamics",
+    "trajectory_dynamics",
 ]

@@ -219,7 +219,8 @@ class ILQGSolver:
 
     The solver keeps a workspace sized to the longest horizon seen so far;
     shorter horizons reuse its first rows, so replanning over a shrinking
-    horizon allocates nothing.
+    horizon allocates nothing. One solver per thread (its workspace and
+    Pinocchio data are not shared safely).
     """
 
     def __init__(
