@@ -51,18 +51,18 @@ def _task_from_args(args):
     )
 
 
-def _transport_from_args(args) -> tuple[str, dict]:
-    opts: dict = {}
-    if args.transport == "can":
-        opts = {
-            "fd": bool(args.can_fd),
-            "interface": args.can_interface,
-            "channel": args.can_channel,
-        }
-        if args.bitrate is not None:
-            opts["bitrate"] = args.bitrate
-        if args.data_bitrate is not None:
-            opts["data_bitrate"] = args.data_bitrate
+def _transport_from_args(args, task) -> tuple[str, dict]:
+    """Transport name and options; the wire's float format defaults to the task's."""
+    from evtele.transport import TransportOptions, available_transports
+
+    if args.transport not in available_transports():
+        raise EvteleError(
+            f"--transport {args.transport!r} is unknown; available: {', '.join(available_transports())}"
+        )
+    if args.float_format is None:
+        args.float_format = task.float_format
+    opts = TransportOptions.from_args(args).kwargs()
+    opts.pop("log_path", None)  # run_episode puts can.log into the output folder
     return args.transport, opts
 
 
@@ -96,7 +96,7 @@ def cmd_run(args) -> int:
     from evtele.sim.episode import run_episode
 
     task = _task_from_args(args)
-    name, opts = _transport_from_args(args)
+    name, opts = _transport_from_args(args, task)
     out = Path(args.out) if args.out else None
     on_step = None
     viewer = None
@@ -200,18 +200,16 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from evtele.transport.config import add_transport_arguments
+
     ap = argparse.ArgumentParser(prog="evtele", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     p = sub.add_parser("run", help="run one episode and print a summary")
     _add_run_options(p)
     p.add_argument("--out", help="output folder for episode.npz and summary.json")
-    p.add_argument("--transport", default="memory", choices=["memory", "can"])
-    p.add_argument("--can-fd", action="store_true", help="CAN FD (64-byte frames)")
-    p.add_argument("--bitrate", type=int, help="CAN (nominal) bitrate, bit/s")
-    p.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate, bit/s")
-    p.add_argument("--can-interface", default="virtual", choices=["virtual", "socketcan"])
-    p.add_argument("--can-channel", help="e.g. vcan0 or can0 (socketcan)")
+    add_transport_arguments(p)
+    p.set_defaults(float_format=None)  # None: the task file's [wire] float_format
     p.add_argument("--viz", action="store_true", help="show the episode live in meshcat")
     p.set_defaults(func=cmd_run)
 
