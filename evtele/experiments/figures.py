@@ -107,14 +107,17 @@ def plot_tradeoff(
 ) -> dict[str, np.ndarray]:
     """Average error P versus average communication rate R, one point per threshold.
 
-    Black: the measured (R, P) with standard-error bars, each labelled with its
-    delta; red: the guaranteed bound P <= delta (Facts 1, 2) at the same R.
+    Black: the measured (R, P) with standard-error bars; red: the guaranteed
+    bound P <= delta (Facts 1, 2) at the same R, each square labelled with its
+    delta. The P axis is logarithmic (the points span several decades below
+    their bounds); delta = 0 (periodic, P = 0) is drawn on the bottom edge.
     ``which`` is ``"est"`` or ``"ctrl"`` (axis labels).
     """
     plt = _pyplot()
     delta, R, P = (np.asarray(a, float) for a in (delta, R, P))
     P_se = np.nan_to_num(np.asarray(P_se, float))
     fig, ax = plt.subplots(figsize=(6.0, 4.2))
+    ax.set_yscale("log", nonpositive="clip")
     (l_bound,) = ax.plot(
         R, delta, "s--", color=_RED, ms=4, lw=0.8, label=rf"bound $\delta^{{{which}}}$"
     )
@@ -126,21 +129,32 @@ def plot_tradeoff(
         color=_BLACK,
         ms=4,
         lw=1.0,
-        label=rf"$\mathcal{{P}}^{{{which}}}$ (mean $\pm$ s.e.)",
+        label=rf"$\mathcal{{P}}^{{{which}}}$ (mean $\pm$ s.e. over runs)",
     )
+    positive = np.concatenate([P[P > 0], delta[delta > 0]])
+    lo = positive.min() / 4 if positive.size else 1e-3
+    hi = positive.max() * 3 if positive.size else 1.0
+    ax.set_ylim(lo, hi)
     for d, r, p in zip(delta, R, P, strict=True):
-        ax.annotate(f"{d:g}", (r, p), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        if d > 0:
+            ax.annotate(
+                rf"$\delta$ = {d:g}", (r, d), textcoords="offset points", xytext=(5, 2),
+                fontsize=7, color=_RED,
+            )  # fmt: skip
+        if p <= 0:  # a log axis cannot show P = 0: mark it on the bottom edge
+            ax.plot([r], [lo], "v", color=_BLACK, ms=5, clip_on=False)
+            text = rf"P = 0 ($\delta$ = {d:g})"
+            ax.annotate(text, (r, lo), textcoords="offset points", xytext=(-4, 5), ha="right",
+                        fontsize=7)  # fmt: skip
     ax.set_xlabel(rf"$\mathcal{{R}}^{{{which}}}$ (average communication rate)")
     ax.set_ylabel(
         rf"$\mathcal{{P}}^{{{which}}}$ (average "
         + ("estimation error)" if which == "est" else "control cost difference)")
     )
-    ax.set_xlim(-0.02, 1.05)
-    ax.set_ylim(bottom=0)
+    ax.set_xlim(-0.02, 1.1)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
-    if which == "ctrl":
-        ax.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(True, which="major", lw=0.3, color="0.85")
     fig.tight_layout()
     _save(fig, png)
     plt.close(fig)
