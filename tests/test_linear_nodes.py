@@ -1,0 +1,67 @@
+"""The same nodes, unchanged, run a KF + LQR on a linear double integrator."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evtele.control import LQRController
+from evtele.estimation import KalmanFilter
+from evtele.nodes import OperatorNode, RobotNode
+from evtele.sim.episode import run_closed_loop
+from evtele.sim.linear import build_linear_setup, double_integrator
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "linear_double_integrator.py"
+
+
+def _setup(seed, delta_est, delta_ctrl=1e-6, steps=600):
+    return build_linear_setup(
+        double_integrator(0.01),
+        x0=np.array([1.0, 0.0]),
+        x_goal=np.zeros(2),
+        n_steps=steps,
+        replan_every=100,
+        process_std=1e-3,
+        measurement_std=0.01,
+        C=np.array([[1.0, 0.0]]),
+        Q_lqr=np.diag([10.0, 1.0]),
+        R_lqr=np.array([[0.1]]),
+        delta_est=delta_est,
+        delta_ctrl=delta_ctrl,
+        seed=seed,
+    )
+
+
+def test_the_nodes_are_the_generic_ones():
+    s = _setup(0, 1.0)
+    assert type(s.robot) is RobotNode and type(s.operator) is OperatorNode
+    assert isinstance(s.robot.estimator, KalmanFilter)
+    assert isinstance(s.operator.controller, LQRController)
+
+
+@pytest.mark.parametrize("delta_est", [0.0, 0.5, 2.0, 8.0])
+def test_facts_hold_with_kf_and_lqr(delta_est):
+    for seed in range(5):
+        res = run_closed_loop(_setup(seed, delta_est))
+        s, a = res.summary, res.arrays
+        assert s["fact1_ok"] and s["fact2_ok"] and s["predictors_agree"]
+        assert np.all(a["d_est"] <= delta_est)
+        if delta_est == 0.0:
+            assert s["R_est"] == 1.0 and s["P_est"] == 0.0
+        else:
+            assert s["R_est"] < 0.2
+        # a constant-gain LQR does not change between decisions: sent once
+        assert s["n_ctrl"] == 1
+        assert s["final_error"] < 0.2 * s["start_goal_distance"]
+
+
+def test_example_script_runs():
+    r = subprocess.run(
+        [sys.executable, str(EXAMPLE), "--steps", "300"], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    assert "KF + LQR" in r.stdout and "Fact 1: True, Fact 2: True" in r.stdout
