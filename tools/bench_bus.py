@@ -10,7 +10,8 @@ simulator's real counts can be put in; the model is
 :func:`evtele.transport.timing.traffic_cost`. Prints a table; the last line is
 one JSON object.
 
-    python tools/bench_bus.py
+    python tools/bench_bus.py                 # mix from 5 simulated paper episodes
+    python tools/bench_bus.py --simulate 0    # the fixed mix given by the options
     python tools/bench_bus.py --estimates 380 --policies 12 --horizon 900 --float-format float64
 """
 
@@ -51,13 +52,45 @@ def scenario_sizes(args: argparse.Namespace) -> dict[str, tuple[list[int], list[
     return {"event": event, "periodic": periodic}
 
 
+def simulated_sizes(seeds: int, float_format: str) -> dict[str, list[tuple[list[int], list[int]]]]:
+    """Message sizes of real paper episodes (memory transport, same codec):
+    event-based for ``seeds`` seeds, periodic (delta = 0) for seed 0."""
+    import numpy as np
+
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import load_task
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml").with_overrides(
+        float_format=float_format
+    )
+
+    def sizes(t, seed):
+        a = run_episode(t, seed).arrays
+        est = a["bytes_est_msg"][a["bytes_est_msg"] > 0]
+        pol = a["bytes_ctrl_msg"][a["bytes_ctrl_msg"] > 0]
+        return [int(b) for b in est], [int(b) for b in np.atleast_1d(pol)]
+
+    return {
+        "event": [sizes(task, seed) for seed in range(seeds)],
+        "periodic": [sizes(task.with_overrides(delta_est=0.0, delta_ctrl=0.0), 0)],
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     results = []
+    if args.simulate > 0:
+        mixes = simulated_sizes(args.simulate, args.float_format)
+    else:
+        mixes = {k: [v] for k, v in scenario_sizes(args).items()}
     for bus, timing in BUSES.items():
         model = LinkModel(timing, acks=not args.no_acks)
-        for mix, (est_sizes, ctrl_sizes) in scenario_sizes(args).items():
-            cost = traffic_cost(model, est_sizes, ctrl_sizes, args.duration)
-            results.append({"bus": bus, "mix": mix, **cost.__dict__})
+        for mix, runs in mixes.items():
+            costs = [traffic_cost(model, e, c, args.duration).__dict__ for e, c in runs]
+            # mean over the simulated seeds (one run for the fixed mixes)
+            mean = {k: sum(c[k] for c in costs) / len(costs) for k in costs[0]}
+            mean["longest_message_s"] = max(c["longest_message_s"] for c in costs)
+            results.append({"bus": bus, "mix": mix, "runs": len(costs), **mean})
     return {
         "scenario": {
             "duration_s": args.duration,
@@ -69,6 +102,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "horizon": args.horizon,
             "policy_period_s": args.policy_period,
             "float_format": args.float_format,
+            "simulated_seeds": args.simulate,
             "acks": not args.no_acks,
             "estimate_bytes": estimate_size(args.nx, args.float_format),
             "policy_bytes": policy_size(args.nx, args.nu, args.horizon, args.float_format),
@@ -83,7 +117,11 @@ def _table(report: dict[str, Any]) -> str:
     head = (
         f"scenario: {s['duration_s']:g} s at Ts {s['ts_s']:g} s, nx={s['nx']}, nu={s['nu']}, "
         f"{s['float_format']}, acks {acks}; estimate {s['estimate_bytes']} B; "
-        f"event-based policy (M={s['horizon']}) {s['policy_bytes']} B"
+        + (
+            f"message mix from {s['simulated_seeds']} simulated paper episodes (event: mean per run)"
+            if s["simulated_seeds"]
+            else f"event-based policy (M={s['horizon']}) {s['policy_bytes']} B"
+        )
     )
     cols = f"{'bus':<13}{'mix':<9}{'est':>6}{'pol':>5}{'KiB':>8}{'frames':>8}"
     cols += f"{'t_est s':>9}{'t_pol s':>9}{'load':>8}{'longest s':>11}  fits"
@@ -93,8 +131,8 @@ def _table(report: dict[str, Any]) -> str:
         frames = r["frames_est"] + r["frames_ctrl"]
         fits = "yes" if r["bus_load"] <= 1 else "NO"
         lines.append(
-            f"{r['bus']:<13}{r['mix']:<9}{r['messages_est']:>6}{r['messages_ctrl']:>5}{kib:>8.1f}"
-            f"{frames:>8}{r['bus_time_est_s']:>9.3f}{r['bus_time_ctrl_s']:>9.3f}"
+            f"{r['bus']:<13}{r['mix']:<9}{r['messages_est']:>6.0f}{r['messages_ctrl']:>5.0f}"
+            f"{kib:>8.1f}{frames:>8.0f}{r['bus_time_est_s']:>9.3f}{r['bus_time_ctrl_s']:>9.3f}"
             f"{r['bus_load']:>8.1%}{r['longest_message_s']:>11.3f}  {fits}"
         )
     lines.append(
@@ -118,6 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--float-format", choices=("float32", "float64"), default="float32")
     parser.add_argument("--no-acks", action="store_true", help="leave the ACK frames out")
+    parser.add_argument(
+        "--simulate",
+        type=int,
+        default=5,
+        help="take the message mix from this many simulated paper episodes (0: the counts above)",
+    )
     args = parser.parse_args(argv)
     report = run(args)
     print(_table(report))
