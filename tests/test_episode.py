@@ -73,7 +73,7 @@ def test_rate_falls_and_error_stays_bounded_as_delta_est_grows():
         P.append(np.mean([s["P_est"] for s in rs]))
     assert R[0] == 1.0 and P[0] == 0.0
     assert all(R[i + 1] <= R[i] for i in range(len(R) - 1)), R
-    assert all(p <= d for p, d in zip(P, deltas)), (P, deltas)
+    assert all(p <= d for p, d in zip(P, deltas, strict=True)), (P, deltas)
     assert R[-1] < 0.5 * R[0], R
 
 
@@ -140,9 +140,23 @@ def test_episode_files_are_complete(tmp_path):
     res = run_episode(short_arm_task(duration_s=1.0), 0, out_dir=tmp_path)
     with np.load(tmp_path / "episode.npz") as z:
         need = {
-            "t", "x_true", "x_hat", "P_hat", "x_check", "P_check", "u", "gamma_est",
-            "d_est_trigger", "d_est", "ctrl_steps", "gamma_ctrl", "d_ctrl_trigger", "d_ctrl",
-            "J_exec", "bytes_est_msg", "bytes_ctrl_msg",
+            "t",
+            "x_true",
+            "x_hat",
+            "P_hat",
+            "x_check",
+            "P_check",
+            "u",
+            "gamma_est",
+            "d_est_trigger",
+            "d_est",
+            "ctrl_steps",
+            "gamma_ctrl",
+            "d_ctrl_trigger",
+            "d_ctrl",
+            "J_exec",
+            "bytes_est_msg",
+            "bytes_ctrl_msg",
         }
         assert need <= set(z.files)
         K = len(z["t"])
@@ -151,9 +165,26 @@ def test_episode_files_are_complete(tmp_path):
             np.testing.assert_array_equal(z[k], res.arrays[k])
     s = json.loads((tmp_path / "summary.json").read_text())
     for key in (
-        "R_est", "P_est", "R_ctrl", "P_ctrl", "max_d_est", "max_d_ctrl", "fact1_ok", "fact2_ok",
-        "final_error", "realized_cost", "n_est", "n_ctrl", "bytes_est", "bytes_ctrl",
-        "wall_time_s", "delta_est", "delta_ctrl", "seed", "task", "versions",
+        "R_est",
+        "P_est",
+        "R_ctrl",
+        "P_ctrl",
+        "max_d_est",
+        "max_d_ctrl",
+        "fact1_ok",
+        "fact2_ok",
+        "final_error",
+        "realized_cost",
+        "n_est",
+        "n_ctrl",
+        "bytes_est",
+        "bytes_ctrl",
+        "wall_time_s",
+        "delta_est",
+        "delta_ctrl",
+        "seed",
+        "task",
+        "versions",
     ):
         assert key in s, key
     assert not list(tmp_path.glob(".*")), "temporary files left behind"

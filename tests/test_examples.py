@@ -11,7 +11,14 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 def test_paper_scenario_example(tmp_path):
     r = subprocess.run(
-        [sys.executable, str(EXAMPLES / "paper_scenario.py"), "--duration", "2", "--out", str(tmp_path)],
+        [
+            sys.executable,
+            str(EXAMPLES / "paper_scenario.py"),
+            "--duration",
+            "2",
+            "--out",
+            str(tmp_path),
+        ],
         capture_output=True,
         text=True,
         timeout=300,

@@ -61,7 +61,10 @@ def test_facts_hold_with_kf_and_lqr(delta_est):
 
 def test_example_script_runs():
     r = subprocess.run(
-        [sys.executable, str(EXAMPLE), "--steps", "300"], capture_output=True, text=True, timeout=120
+        [sys.executable, str(EXAMPLE), "--steps", "300"],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert r.returncode == 0, r.stderr
     assert "KF + LQR" in r.stdout and "Fact 1: True, Fact 2: True" in r.stdout

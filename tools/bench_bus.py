@@ -118,7 +118,8 @@ def _table(report: dict[str, Any]) -> str:
         f"scenario: {s['duration_s']:g} s at Ts {s['ts_s']:g} s, nx={s['nx']}, nu={s['nu']}, "
         f"{s['float_format']}, acks {acks}; estimate {s['estimate_bytes']} B; "
         + (
-            f"message mix from {s['simulated_seeds']} simulated paper episodes (event: mean per run)"
+            f"message mix from {s['simulated_seeds']} simulated paper episodes "
+            "(event: mean per run)"
             if s["simulated_seeds"]
             else f"event-based policy (M={s['horizon']}) {s['policy_bytes']} B"
         )

@@ -69,7 +69,8 @@ def main() -> None:
         "reference_2000_aba_derivatives_s": ref,
         "episode_over_reference": statistics.mean(times) / ref,
     }
-    print(f"episode wall time: mean {out['episode_wall_s_mean']:.3f} s, min {out['episode_wall_s_min']:.3f} s")
+    mean, best = out["episode_wall_s_mean"], out["episode_wall_s_min"]
+    print(f"episode wall time: mean {mean:.3f} s, min {best:.3f} s")
     print(json.dumps(out))
 
 

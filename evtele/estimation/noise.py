@@ -65,7 +65,9 @@ class PiecewiseNoise(NoiseSchedule):
         ws = tuple((int(a), int(e), float(s)) for a, e, s in self.windows)
         for a, e, s in ws:
             if e < a or s < 0:
-                raise ConfigError(f"noise window ({a}, {e}, {s}) needs k_end >= k_start, scale >= 0")
+                raise ConfigError(
+                    f"noise window ({a}, {e}, {s}) needs k_end >= k_start, scale >= 0"
+                )
         object.__setattr__(self, "windows", ws)
         # frozen dataclass: set the (private, mutable) cache the way the fields are set
         object.__setattr__(self, "_cache", {})
@@ -95,7 +97,9 @@ class _CallableNoise(NoiseSchedule):
         return np.asarray(self.fn(k), dtype=float)
 
 
-def as_schedule(noise: NoiseSchedule | np.ndarray | Callable[[int], np.ndarray], n: int) -> NoiseSchedule:
+def as_schedule(
+    noise: NoiseSchedule | np.ndarray | Callable[[int], np.ndarray], n: int
+) -> NoiseSchedule:
     """Accept a schedule, a constant matrix, or a callable ``k -> [n, n]``."""
     if isinstance(noise, NoiseSchedule):
         sched = noise

@@ -30,7 +30,9 @@ def estimate_msg(b: Gaussian) -> EstimateMsg:
 
 
 def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
-    return Gaussian(np.asarray(msg.mean, dtype=float), np.asarray(msg.cov, dtype=float), int(msg.step))
+    return Gaussian(
+        np.asarray(msg.mean, dtype=float), np.asarray(msg.cov, dtype=float), int(msg.step)
+    )
 
 
 def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaussian | None:

@@ -20,8 +20,8 @@ import numpy as np
 from evtele.estimation.base import Estimator
 from evtele.estimation.belief import Gaussian
 from evtele.nodes.base import NodeCounters
-from evtele.nodes.robot_node import sent_bytes
 from evtele.nodes.convert import belief_from_msg_checked, policy_from_wire, policy_msg
+from evtele.nodes.robot_node import sent_bytes
 from evtele.triggers import ControlTrigger
 
 __all__ = ["OperatorNode", "ControlDecision"]

@@ -60,7 +60,9 @@ class RobotNode:
         control_law: ControlLaw = "predicted",
     ) -> None:
         if control_law not in ("predicted", "estimated"):
-            raise ConfigError(f"control_law={control_law!r}: use 'predicted' (19) or 'estimated' (20)")
+            raise ConfigError(
+                f"control_law={control_law!r}: use 'predicted' (19) or 'estimated' (20)"
+            )
         self.estimator = estimator
         self.predictor = predictor
         self.trigger = trigger
@@ -98,8 +100,9 @@ class RobotNode:
         """Take the newest valid policy that arrived; returns whether one did."""
         got = False
         for msg in self.endpoint.receive():
-            pol = policy_from_msg(msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k,
-                                  self.counters)
+            pol = policy_from_msg(
+                msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters
+            )
             if pol is not None:
                 self.policy = pol
                 self.counters.received += 1

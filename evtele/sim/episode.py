@@ -32,9 +32,10 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -242,7 +243,8 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches:
         msg = (
             f"evtele: FACT VIOLATION in episode seed={s.get('seed')} task={s.get('task')}: "
             f"fact1_ok={fact1} (max d_est {s['max_d_est']:.3g} vs delta_est {setup.delta_est}), "
-            f"fact2_ok={fact2} (max d_ctrl {s['max_d_ctrl']:.3g} vs delta_ctrl {setup.delta_ctrl}), "
+            f"fact2_ok={fact2} "
+            f"(max d_ctrl {s['max_d_ctrl']:.3g} vs delta_ctrl {setup.delta_ctrl}), "
             f"predictor mismatches={mismatches}"
         )
         print(msg, file=sys.stderr)
@@ -272,7 +274,9 @@ def build_setup(
     steps = lambda s: int(round(s / task.ts_s))  # noqa: E731
     Q_nom = _diag(task.process_std)
     windows_true = [(steps(w.start_s), steps(w.end_s), w.scale) for w in task.noise_windows]
-    windows_known = [(steps(w.start_s), steps(w.end_s), w.scale) for w in task.noise_windows if w.robot_knows]
+    windows_known = [
+        (steps(w.start_s), steps(w.end_s), w.scale) for w in task.noise_windows if w.robot_knows
+    ]
     Q_true = PiecewiseNoise(Q_nom, windows_true)
     Q_robot = PiecewiseNoise(Q_nom, windows_known)
     Q_pred = ConstantNoise(Q_nom)

@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evtele.divergence import KLDivergence
 from evtele.errors import DimensionError
 from evtele.estimation.belief import Gaussian
 from evtele.estimation.kf import KalmanFilter
 from evtele.estimation.noise import ConstantNoise
-from evtele.divergence import KLDivergence
 from evtele.nodes.operator_node import OperatorNode
 from evtele.nodes.robot_node import RobotNode
 from evtele.sim.plant import Plant
@@ -103,12 +103,22 @@ def build_linear_setup(
     plant = Plant(model.step, lambda x: C @ x, x0, ConstantNoise(Q), ConstantNoise(R), rng)
     tr = create_transport(transport)
     rn = RobotNode(
-        kf, pred_r, EstimationTrigger(delta_est, KLDivergence()), tr.endpoint("robot"), belief0,
-        u_min=model.u_min, u_max=model.u_max,
+        kf,
+        pred_r,
+        EstimationTrigger(delta_est, KLDivergence()),
+        tr.endpoint("robot"),
+        belief0,
+        u_min=model.u_min,
+        u_max=model.u_max,
     )
     op = OperatorNode(
-        pred_o, controller, ControlTrigger(delta_ctrl), tr.endpoint("operator"), belief0,
-        u_min=model.u_min, u_max=model.u_max,
+        pred_o,
+        controller,
+        ControlTrigger(delta_ctrl),
+        tr.endpoint("operator"),
+        belief0,
+        u_min=model.u_min,
+        u_max=model.u_max,
     )
     return EpisodeSetup(
         plant=plant,
