@@ -109,6 +109,8 @@ class RobotModel:
             )
         if not (self.ts_s > 0 and np.isfinite(self.ts_s)):
             raise RobotLoadError(f"ts_s={self.ts_s!r} must be a positive number of seconds")
+        # sizes are read on every step of every loop: keep them as plain ints
+        self._nq, self._nv = int(self.model.nq), int(self.model.nv)
         if not self.ee_frame:
             self.ee_frame = self.model.frames[self.model.nframes - 1].name
         if not self.model.existFrame(self.ee_frame):
@@ -134,15 +136,15 @@ class RobotModel:
     # ------------------------------------------------------------------ sizes
     @property
     def nq(self) -> int:
-        return int(self.model.nq)
+        return self._nq
 
     @property
     def nv(self) -> int:
-        return int(self.model.nv)
+        return self._nv
 
     @property
     def nx(self) -> int:
-        return self.nq + self.nv
+        return self._nq + self._nv
 
     @property
     def nu(self) -> int:

@@ -40,7 +40,10 @@ class Gaussian:
                 f"Gaussian cov has shape {cov.shape}; it must be ({n}, {n}) to match the mean"
             )
         object.__setattr__(self, "mean", _readonly(mean))
-        object.__setattr__(self, "cov", _readonly(0.5 * (cov + cov.T)))
+        sym = cov + cov.T  # a new array: no copy of the caller's is kept
+        sym *= 0.5
+        sym.setflags(write=False)
+        object.__setattr__(self, "cov", sym)
         object.__setattr__(self, "k", int(self.k))
 
     @property
