@@ -93,9 +93,12 @@ def _watch_parent(parent_pid: int) -> None:
             os._exit(3)
 
 
-def _worker_init(parent_pid: int) -> None:
+def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    # the direct parent: the sweep under "spawn", the fork server under "forkserver"
+    # (which itself exits when the sweep dies)
+    parent = os.getppid()
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
 def run_episodes(
@@ -184,7 +187,7 @@ def _run_pool(work: list[_Job], jobs: int, stats: RunStats, bar, start_method: s
     saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
     os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the workers spawned now
     try:
-        pool = ctx.Pool(jobs, initializer=_worker_init, initargs=(os.getpid(),))
+        pool = ctx.Pool(jobs, initializer=_worker_init)
     finally:
         for k, v in saved.items():
             if v is None:
