@@ -271,7 +271,8 @@ def test_bench_bus_prints_a_table_and_json_last(capsys: pytest.CaptureFixture[st
     import json
 
     bench = _load_bench()
-    assert bench.main(["--estimates", "250", "--policies", "8", "--horizon", "900"]) == 0
+    fixed_mix = ["--simulate", "0", "--estimates", "250", "--policies", "8", "--horizon", "900"]
+    assert bench.main(fixed_mix) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     report = json.loads(lines[-1])
     assert report["scenario"]["estimates"] == 250 and report["scenario"]["policy_bytes"] == 36_020
@@ -286,6 +287,23 @@ def test_bench_bus_prints_a_table_and_json_last(capsys: pytest.CaptureFixture[st
     # the orientation figure of the issue: 2000 steps of the arm policy, classic 1 Mbit/s, > 1 s
     assert rows[("classic-1M", "periodic")]["longest_message_s"] > 1.0
     assert any("periodic" in line for line in lines[:-1])
+
+
+def test_bench_bus_takes_the_mix_from_simulated_episodes(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import json
+
+    bench = _load_bench()
+    assert bench.main(["--simulate", "1"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = {(r["bus"], r["mix"]): r for r in report["results"]}
+    periodic = rows[("classic-1M", "periodic")]
+    event = rows[("classic-1M", "event")]
+    # periodic: an estimate every step and a policy every decision of the paper's task
+    assert periodic["messages_est"] == 2000 and periodic["messages_ctrl"] == 20
+    assert 0 < event["messages_est"] < 2000 and 1 <= event["messages_ctrl"] < 20
+    assert event["bus_load"] < periodic["bus_load"]
 
 
 # ------------------------------------------------------------- memory inject

@@ -58,6 +58,14 @@ _MSG_TYPE: dict[Kind, MsgType] = {"est": MsgType.ESTIMATE, "ctrl": MsgType.POLIC
 _ACK_TYPE: dict[Kind, MsgType] = {"est": MsgType.ACK_ESTIMATE, "ctrl": MsgType.ACK_POLICY}
 
 
+def bus_timing(**params: Any) -> CanBitTiming:
+    """The :class:`CanBitTiming` of a transport's options; bad values are a TransportError."""
+    try:
+        return CanBitTiming(**params)
+    except ValueError as err:
+        raise TransportError(f"invalid bus timing: {err}") from err
+
+
 @dataclass(frozen=True)
 class SendRecord:
     """Accounting of one sent message (frames and bus time from the link model)."""

@@ -34,10 +34,10 @@ import isotp
 
 from evtele.errors import TransportError
 from evtele.transport import ids
-from evtele.transport.base import DEFAULT_MAX_MESSAGE_BYTES, Endpoint, Side, Transport
+from evtele.transport.base import DEFAULT_MAX_MESSAGE_BYTES, Endpoint, Side, Transport, bus_timing
 from evtele.transport.canlog import LogEntry, read_can_log, read_can_log_entries
 from evtele.transport.segmentation import PAD_BYTE
-from evtele.transport.timing import CanBitTiming, Stuffing
+from evtele.transport.timing import Stuffing
 from evtele.wire import FloatFormat
 
 __all__ = ["CanTransport", "CanEndpoint", "read_can_log", "read_can_log_entries", "LogEntry"]
@@ -286,17 +286,14 @@ class CanTransport(Transport):
         isotp_timeout_s: float = 1.0,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
-        try:
-            timing = CanBitTiming(
-                bitrate=bitrate,
-                data_bitrate=data_bitrate,
-                fd=fd,
-                brs=brs,
-                stuffing=stuffing,
-                ifs_bits=ifs_bits,
-            )
-        except ValueError as err:
-            raise TransportError(f"invalid bus timing: {err}") from err
+        timing = bus_timing(
+            bitrate=bitrate,
+            data_bitrate=data_bitrate,
+            fd=fd,
+            brs=brs,
+            stuffing=stuffing,
+            ifs_bits=ifs_bits,
+        )
         super().__init__(
             float_format=float_format,
             acks=acks,

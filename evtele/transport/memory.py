@@ -16,8 +16,15 @@ from __future__ import annotations
 import threading
 
 from evtele.errors import TransportError
-from evtele.transport.base import DEFAULT_MAX_MESSAGE_BYTES, SIDES, Endpoint, Side, Transport
-from evtele.transport.timing import CanBitTiming, Stuffing
+from evtele.transport.base import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    SIDES,
+    Endpoint,
+    Side,
+    Transport,
+    bus_timing,
+)
+from evtele.transport.timing import Stuffing
 from evtele.wire import FloatFormat
 
 __all__ = ["MemoryTransport", "MemoryEndpoint"]
@@ -59,17 +66,14 @@ class MemoryTransport(Transport):
         blocksize: int = 0,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
-        try:
-            timing = CanBitTiming(
-                bitrate=bitrate,
-                data_bitrate=data_bitrate,
-                fd=fd,
-                brs=brs,
-                stuffing=stuffing,
-                ifs_bits=ifs_bits,
-            )
-        except ValueError as err:
-            raise TransportError(f"invalid bus timing: {err}") from err
+        timing = bus_timing(
+            bitrate=bitrate,
+            data_bitrate=data_bitrate,
+            fd=fd,
+            brs=brs,
+            stuffing=stuffing,
+            ifs_bits=ifs_bits,
+        )
         super().__init__(
             float_format=float_format,
             acks=acks,
