@@ -3,11 +3,12 @@
 Crocoddyl's conventions differ from ours (which are the paper's): its running
 costs are multiplied by ``dt`` and its quadratic activations carry a 1/2. So a
 running weight ``w`` of ours becomes ``2 w / dt`` there and a terminal weight
-``2 w``. Only pieces checked to run under the pinned versions are used
-(ResidualModelState/Control, ActivationModelWeightedQuad, CostModelSum,
-ActuationModelFull, FreeFwdDynamics, IntegratedActionModelEuler); a
-subprocess builds them once first, so a crash there skips instead of killing
-the test run.
+``2 w``; :func:`evtele.control.benchmarks.crocoddyl_problem` builds the
+problems (``tools/bench_control.py`` times the same ones). Only pieces
+checked to run under the pinned versions are used (ResidualModelState/Control,
+ActivationModelWeightedQuad, CostModelSum, ActuationModelFull,
+FreeFwdDynamics, IntegratedActionModelEuler); a subprocess builds them once
+first, so a crash there skips instead of killing the test run.
 
 Gravity: under crocoddyl 3.2.1 with pin 4.1.0, FreeFwdDynamics computes the
 accelerations *without gravity* (``test_crocoddyl_dynamics_vs_ours`` pins this
@@ -26,6 +27,7 @@ import pinocchio as pin
 import pytest
 
 from evtele.control import ILQGSettings, ILQGSolver, QuadraticCost, paper_arm_cost
+from evtele.control.benchmarks import crocoddyl_problem
 from evtele.robot import load_robot
 
 crocoddyl = pytest.importorskip("crocoddyl")
@@ -60,54 +62,6 @@ def _crocoddyl_pieces_run() -> None:
         pytest.skip(
             f"crocoddyl pieces do not run here (rc={proc.returncode}): {proc.stderr[-300:]}"
         )
-
-
-def _crocoddyl_problem(robot, x0, T, Q, R, Qf, x_ref, with_limits):
-    """Crocoddyl shooting problem equal to ours: weights 2w/dt (running), 2w (terminal)."""
-    dt = robot.ts_s
-    nu = robot.nu
-    state = crocoddyl.StateMultibody(robot.model)
-    act = crocoddyl.ActuationModelFull(state)
-    run_costs = crocoddyl.CostModelSum(state, nu)
-    run_costs.addCost(
-        "u",
-        crocoddyl.CostModelResidual(
-            state,
-            crocoddyl.ActivationModelWeightedQuad(2.0 * R / dt),
-            crocoddyl.ResidualModelControl(state, nu),
-        ),
-        1.0,
-    )
-    if np.any(Q):
-        run_costs.addCost(
-            "x",
-            crocoddyl.CostModelResidual(
-                state,
-                crocoddyl.ActivationModelWeightedQuad(2.0 * Q / dt),
-                crocoddyl.ResidualModelState(state, x_ref, nu),
-            ),
-            1.0,
-        )
-    term_costs = crocoddyl.CostModelSum(state, nu)
-    term_costs.addCost(
-        "x",
-        crocoddyl.CostModelResidual(
-            state,
-            crocoddyl.ActivationModelWeightedQuad(2.0 * Qf),
-            crocoddyl.ResidualModelState(state, x_ref, nu),
-        ),
-        1.0,
-    )
-    running = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, run_costs), dt
-    )
-    terminal = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, term_costs), 0.0
-    )
-    if with_limits:
-        running.u_lb = robot.u_min.copy()
-        running.u_ub = robot.u_max.copy()
-    return crocoddyl.ShootingProblem(x0, [running] * T, terminal)
 
 
 def _crocoddyl_solve(problem, solver_cls, us0, max_iter=300):
@@ -162,7 +116,7 @@ def test_paper_arm_reach_T2000_matches_fddp() -> None:
     ours = ILQGSolver(robot, cost, _TIGHT).solve(x0, T)
     assert ours.converged, ours.reason
     W = np.array([1e4, 1e4, 1e3, 1e3])
-    prob = _crocoddyl_problem(robot, x0, T, np.zeros(4), np.full(2, 1e-4), W, xg, False)
+    prob = crocoddyl_problem(robot, x0, T, np.zeros(4), np.full(2, 1e-4), W, xg, False)
     s, xs_c, us_c = _crocoddyl_solve(prob, crocoddyl.SolverFDDP, np.zeros((T, 2)))
     # the problems are the same: our cost of Crocoddyl's trajectory is Crocoddyl's cost
     assert cost.total(0, xs_c, us_c) == pytest.approx(s.cost, rel=1e-12)
@@ -193,7 +147,7 @@ def test_ur5_reach_with_torque_limits_matches_boxfddp() -> None:
     ours = ILQGSolver(robot, cost, _TIGHT).solve(x0, T)
     assert ours.converged, ours.reason
     assert ours.qp_solves > 0
-    prob = _crocoddyl_problem(robot, x0, T, Q, R, Qf, xg, True)
+    prob = crocoddyl_problem(robot, x0, T, Q, R, Qf, xg, True)
     for solver_cls in (crocoddyl.SolverBoxFDDP, crocoddyl.SolverBoxDDP):
         s, xs_c, us_c = _crocoddyl_solve(prob, solver_cls, np.zeros((T, 6)))
         assert cost.total(0, xs_c, us_c) == pytest.approx(s.cost, rel=1e-12)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from evtele.control import ILQGController, paper_arm_cost
+from evtele.control.benchmarks import replanning_episode
 from evtele.control.dynamics import TrajectoryDynamics
 from evtele.robot import load_robot
 
@@ -66,17 +67,10 @@ def test_closed_loop_paper_episode_is_fast() -> None:
     ctrl = ILQGController(robot, paper_arm_cost(xg), K)
     ctrl.design(0, x0)  # numba kernels compiled / loaded from cache before timing
     ctrl.reset()
-    rng = np.random.default_rng(0)
     t0 = time.perf_counter()
-    x, applied = x0.copy(), None
-    for k in range(K):
-        if k % 100 == 0:
-            new = ctrl.design(k, x)
-            j_new = ctrl.cost_of(new, k, x)
-            j_old = ctrl.cost_of(applied, k, x) if applied is not None else np.inf
-            if abs(j_new - j_old) >= 1e-6:
-                applied = new
-        x = robot.step(x, applied(k, x)) + rng.normal(0.0, 2e-4, 4)
+    x = replanning_episode(
+        robot, ctrl, x0, K, replan_every=100, delta_ctrl=1e-6, noise_std=2e-4, seed=0
+    )
     elapsed = time.perf_counter() - t0
     assert np.abs(x - xg)[:2].max() < 0.01
     assert elapsed < 5.0, f"episode took {elapsed:.2f} s"

@@ -1,6 +1,7 @@
 """Benchmark of evtele's iLQG against Crocoddyl (not a test; ``make bench``).
 
-Problems (the same as tests/test_control_crocoddyl.py):
+Problems (the same as tests/test_control_crocoddyl.py, built by
+``evtele.control.benchmarks.crocoddyl_problem``):
 
 - arm: the paper's reach, two-link arm, T = 2000, ts = 0.01, no limits,
   against ``crocoddyl.SolverFDDP``;
@@ -37,6 +38,7 @@ from evtele.control import (
     paper_arm_cost,
     policy_cost,
 )
+from evtele.control.benchmarks import crocoddyl_problem, replanning_episode
 from evtele.robot import load_robot
 
 # Both solvers run to the same accuracy (cost to ~1e-12 relative): Crocoddyl's
@@ -48,52 +50,6 @@ X0_ARM = np.array([0.0, np.pi, 0.0, 0.0])
 XG_ARM = np.array([np.pi / 2, 0.0, 0.0, 0.0])
 
 
-def _croc_problem(crocoddyl, robot, x0, T, Q, R, Qf, x_ref, with_limits):
-    dt, nu = robot.ts_s, robot.nu
-    state = crocoddyl.StateMultibody(robot.model)
-    act = crocoddyl.ActuationModelFull(state)
-    run = crocoddyl.CostModelSum(state, nu)
-    run.addCost(
-        "u",
-        crocoddyl.CostModelResidual(
-            state,
-            crocoddyl.ActivationModelWeightedQuad(2.0 * R / dt),
-            crocoddyl.ResidualModelControl(state, nu),
-        ),
-        1.0,
-    )
-    if np.any(Q):
-        run.addCost(
-            "x",
-            crocoddyl.CostModelResidual(
-                state,
-                crocoddyl.ActivationModelWeightedQuad(2.0 * Q / dt),
-                crocoddyl.ResidualModelState(state, x_ref, nu),
-            ),
-            1.0,
-        )
-    term = crocoddyl.CostModelSum(state, nu)
-    term.addCost(
-        "x",
-        crocoddyl.CostModelResidual(
-            state,
-            crocoddyl.ActivationModelWeightedQuad(2.0 * Qf),
-            crocoddyl.ResidualModelState(state, x_ref, nu),
-        ),
-        1.0,
-    )
-    m_run = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, run), dt
-    )
-    m_term = crocoddyl.IntegratedActionModelEuler(
-        crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, term), 0.0
-    )
-    if with_limits:
-        m_run.u_lb = robot.u_min.copy()
-        m_run.u_ub = robot.u_max.copy()
-    return crocoddyl.ShootingProblem(x0, [m_run] * T, m_term)
-
-
 def _best(fn, repeat):
     best, out = np.inf, None
     for _ in range(repeat):
@@ -101,6 +57,23 @@ def _best(fn, repeat):
         out = fn()
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def _versus(
+    name: str, t_ev: float, it_ev: int, cost_ev: float, t_cr: float, it_cr: int, cost_cr: float
+) -> dict[str, float | int]:
+    """JSON fields ``{name}_*`` of one evtele-vs-Crocoddyl solve: iterations, times, ratios."""
+    return {
+        f"{name}_evtele_iterations": it_ev,
+        f"{name}_crocoddyl_iterations": it_cr,
+        f"{name}_evtele_total_s": t_ev,
+        f"{name}_crocoddyl_total_s": t_cr,
+        f"{name}_evtele_per_iter_ms": 1e3 * t_ev / it_ev,
+        f"{name}_crocoddyl_per_iter_ms": 1e3 * t_cr / it_cr,
+        f"{name}_per_iter_ratio": (t_ev / it_ev) / (t_cr / it_cr),
+        f"{name}_total_ratio": t_ev / t_cr,
+        f"{name}_cost_rel_diff": abs(cost_ev - cost_cr) / abs(cost_cr),
+    }
 
 
 def _compile_time() -> float:
@@ -163,17 +136,10 @@ def _episode_time() -> float:
     robot = load_robot("two_link_arm")
     K = 2000
     ctrl = ILQGController(robot, paper_arm_cost(XG_ARM), K)
-    rng = np.random.default_rng(0)
     t0 = time.perf_counter()
-    x, applied = X0_ARM.copy(), None
-    for k in range(K):
-        if k % 100 == 0:
-            new = ctrl.design(k, x)
-            j_new = ctrl.cost_of(new, k, x)
-            j_old = ctrl.cost_of(applied, k, x) if applied is not None else np.inf
-            if abs(j_new - j_old) >= 1e-6:
-                applied = new
-        x = robot.step(x, applied(k, x)) + rng.normal(0.0, 2e-4, 4)
+    replanning_episode(
+        robot, ctrl, X0_ARM, K, replan_every=100, delta_ctrl=1e-6, noise_std=2e-4, seed=0
+    )
     return time.perf_counter() - t0
 
 
@@ -198,16 +164,8 @@ def main() -> None:
     solver = ILQGSolver(arm, cost, SETTINGS)
     solver.solve(X0_ARM, T)
     t_ev, res = _best(lambda: solver.solve(X0_ARM, T), args.repeat)
-    prob = _croc_problem(
-        crocoddyl,
-        arm,
-        X0_ARM,
-        T,
-        np.zeros(4),
-        np.full(2, 1e-4),
-        np.array([1e4, 1e4, 1e3, 1e3]),
-        XG_ARM,
-        False,
+    prob = crocoddyl_problem(
+        arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4), np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False
     )
     us0 = [np.zeros(2)] * T
     xs0 = prob.rollout(us0)
@@ -229,17 +187,7 @@ def main() -> None:
     prob.nthreads = nthreads
     out["arm_crocoddyl_nthreads"] = int(nthreads)
     out["arm_per_iter_ratio_vs_1thread"] = (t_ev / it_ev) / (t_cr1 / s_arm1.iter)
-    out.update(
-        arm_evtele_iterations=it_ev,
-        arm_crocoddyl_iterations=it_cr,
-        arm_evtele_total_s=t_ev,
-        arm_crocoddyl_total_s=t_cr,
-        arm_evtele_per_iter_ms=1e3 * t_ev / it_ev,
-        arm_crocoddyl_per_iter_ms=1e3 * t_cr / it_cr,
-        arm_per_iter_ratio=(t_ev / it_ev) / (t_cr / it_cr),
-        arm_total_ratio=t_ev / t_cr,
-        arm_cost_rel_diff=abs(res.cost - s_arm.cost) / abs(s_arm.cost),
-    )
+    out.update(_versus("arm", t_ev, it_ev, res.cost, t_cr, it_cr, s_arm.cost))
     tm = res.timings
     print(
         f"arm T={T}: evtele {it_ev} it, {1e3 * t_ev:.1f} ms ({1e3 * t_ev / it_ev:.2f} ms/it; "
@@ -297,7 +245,7 @@ def main() -> None:
     s5 = ILQGSolver(ur5, c5, SETTINGS)
     s5.solve(x0, T5)
     t_ev5, r5 = _best(lambda: s5.solve(x0, T5), args.repeat)
-    prob5 = _croc_problem(crocoddyl, ur5, x0, T5, Q, R, Qf, xg, True)
+    prob5 = crocoddyl_problem(ur5, x0, T5, Q, R, Qf, xg, True)
     u50 = [np.zeros(6)] * T5
     x50 = prob5.rollout(u50)
     s_box = crocoddyl.SolverBoxFDDP(prob5)
@@ -308,18 +256,8 @@ def main() -> None:
         return s_box
 
     t_cr5, sc5 = _best(croc_ur5, args.repeat)
-    out.update(
-        ur5_evtele_iterations=r5.iterations,
-        ur5_crocoddyl_iterations=sc5.iter,
-        ur5_evtele_total_s=t_ev5,
-        ur5_crocoddyl_total_s=t_cr5,
-        ur5_evtele_per_iter_ms=1e3 * t_ev5 / r5.iterations,
-        ur5_crocoddyl_per_iter_ms=1e3 * t_cr5 / sc5.iter,
-        ur5_per_iter_ratio=(t_ev5 / r5.iterations) / (t_cr5 / sc5.iter),
-        ur5_total_ratio=t_ev5 / t_cr5,
-        ur5_cost_rel_diff=abs(r5.cost - sc5.cost) / abs(sc5.cost),
-        ur5_qp_solves=r5.qp_solves,
-    )
+    out.update(_versus("ur5", t_ev5, r5.iterations, r5.cost, t_cr5, sc5.iter, sc5.cost))
+    out["ur5_qp_solves"] = r5.qp_solves
     print(
         f"ur5 T={T5} (limits): evtele {r5.iterations} it, {1e3 * t_ev5:.1f} ms "
         f"({1e3 * t_ev5 / r5.iterations:.2f} ms/it, {r5.qp_solves} box QPs in "
