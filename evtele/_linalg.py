@@ -6,6 +6,13 @@ most expensive part of an episode. These kernels do the same arithmetic --
 Cholesky factorisation and forward substitution -- without the overhead.
 Forward substitution with a factor against itself gives the identity
 exactly, so ``KL(p, p)`` is exactly 0.
+
+The controller's compiled kernels (:mod:`evtele.control._kernels`) call
+:func:`cholesky_lower`, :func:`forward_substitution` and
+:func:`euler_step_jacobians` too. Numba's on-disk cache of a kernel does not
+notice a change to a function it calls from another file (numba issue
+#1833), so after editing one of these three, delete
+``evtele/control/__pycache__/_kernels.*.nb[ic]`` (or touch ``_kernels.py``).
 """
 
 from __future__ import annotations
@@ -15,7 +22,15 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["cholesky_lower", "kl_gaussian_kernel", "mahalanobis_sq_kernel"]
+__all__ = [
+    "cholesky_lower",
+    "euler_step_jacobians",
+    "forward_substitution",
+    "joseph_update_kernel",
+    "kl_gaussian_kernel",
+    "mahalanobis_sq_kernel",
+    "propagate_cov",
+]
 
 
 @njit(cache=True)
@@ -39,7 +54,8 @@ def cholesky_lower(A: np.ndarray, L: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def _forward(L: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+def forward_substitution(L: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """``out = L^-1 b`` for a lower triangular ``L``; ``out`` may be ``b`` (in place)."""
     n = L.shape[0]
     for i in range(n):
         s = b[i]
@@ -68,12 +84,12 @@ def kl_gaussian_kernel(mu1, S1, mu2, S2) -> tuple[float, int]:
     for j in range(n):
         for i in range(n):
             col[i] = L1[i, j]
-        _forward(L2, col, res)
+        forward_substitution(L2, col, res)
         for i in range(n):
             trace += res[i] * res[i]
     for i in range(n):
         col[i] = mu2[i] - mu1[i]
-    _forward(L2, col, res)
+    forward_substitution(L2, col, res)
     maha = 0.0
     logdet = 0.0
     for i in range(n):
@@ -91,7 +107,7 @@ def mahalanobis_sq_kernel(d, S) -> tuple[float, int]:
     if not cholesky_lower(S, L):
         return math.nan, 1
     res = np.empty(n)
-    _forward(L, d, res)
+    forward_substitution(L, d, res)
     s = 0.0
     for i in range(n):
         s += res[i] * res[i]

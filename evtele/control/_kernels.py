@@ -9,13 +9,18 @@ preallocated buffers, without allocating.
 Everything here is private; :mod:`evtele.control.dynamics` and
 :mod:`evtele.control.ilqg` are the callers. Kernels are compiled on first
 use and cached on disk (``__pycache__``), so only the first process pays the
-compile time.
+compile time. The Cholesky factor, forward substitution and Euler Jacobians
+come from :mod:`evtele._linalg` (shared with the estimators and the
+divergence); numba's cache here does not see a change there (see that
+module's docstring).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from evtele._linalg import cholesky_lower, euler_step_jacobians, forward_substitution
 
 # Return codes of backward_sweep.
 SWEEP_DONE = 0
@@ -57,26 +62,9 @@ def euler_post(t, xs, us, F, r, lohi, dt, clip, ddq):  # pragma: no cover - comp
 def euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu):  # pragma: no cover - compiled
     """``Fx[t]``, ``Fu[t]`` of semi-implicit Euler from the ABA derivatives.
 
-    ``v+ = v + dt a``, ``q+ = q + dt v+``, so the velocity rows are
-    ``[dt da_dq, I + dt da_dv | dt M^-1]`` and the position rows are ``dt``
-    times them plus ``[I, 0 | 0]``.
+    See :func:`evtele._linalg.euler_step_jacobians` (the same step, one knot).
     """
-    nv = minv.shape[0]
-    nq = Fx.shape[1] - nv
-    for i in range(nv):
-        for j in range(nq):
-            Fx[t, nq + i, j] = dt * da_dq[i, j]
-        for j in range(nv):
-            Fx[t, nq + i, nq + j] = dt * da_dv[i, j]
-        Fx[t, nq + i, nq + i] += 1.0
-        for j in range(nv):
-            Fu[t, nq + i, j] = dt * minv[i, j]
-    for i in range(nq):
-        for j in range(nq + nv):
-            Fx[t, i, j] = dt * Fx[t, nq + i, j]
-        Fx[t, i, i] += 1.0
-        for j in range(nv):
-            Fu[t, i, j] = dt * Fu[t, nq + i, j]
+    euler_step_jacobians(dt, da_dq, da_dv, minv, Fx[t], Fu[t])
 
 
 @njit(cache=True)
@@ -89,34 +77,10 @@ def euler_post_jac(
 
 
 @njit(cache=True)
-def _cholesky(A, L):  # pragma: no cover - compiled
-    """Lower Cholesky factor of ``A`` into ``L``; False if ``A`` is not positive definite."""
-    n = A.shape[0]
-    for i in range(n):
-        for j in range(i + 1):
-            s = A[i, j]
-            for p in range(j):
-                s -= L[i, p] * L[j, p]
-            if i == j:
-                if not (s > 0.0):
-                    return False
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-        for j in range(i + 1, n):
-            L[i, j] = 0.0
-    return True
-
-
-@njit(cache=True)
 def _chol_solve_neg(L, b, out):  # pragma: no cover - compiled
     """``out = -(L L^T)^-1 b`` for a vector ``b``."""
     n = L.shape[0]
-    for i in range(n):
-        s = b[i]
-        for p in range(i):
-            s -= L[i, p] * out[p]
-        out[i] = s / L[i, i]
+    forward_substitution(L, b, out)
     for i in range(n - 1, -1, -1):
         s = out[i]
         for p in range(i + 1, n):
@@ -136,6 +100,27 @@ def _chol_solve_neg_mat(L, B, out, col):  # pragma: no cover - compiled
         _chol_solve_neg(L, col, col)  # in place: entry i is read before it is written
         for i in range(n):
             out[i, c] = col[i]
+
+
+@njit(cache=True)
+def _q_grad_hess(lg, lh, M, vx, VM, g, H):  # pragma: no cover - compiled
+    """``g = lg + M^T vx`` and ``H = lh + M^T VM`` (``VM = V' M``), ``H`` symmetric.
+
+    ``M`` is ``A`` (giving ``Qx``, ``Qxx``) or ``B`` (giving ``Qu``, ``Quu``).
+    """
+    n = g.shape[0]
+    nx = M.shape[0]
+    for i in range(n):
+        s = lg[i]
+        for p in range(nx):
+            s += M[p, i] * vx[p]
+        g[i] = s
+        for j in range(i, n):
+            s = lh[i, j]
+            for p in range(nx):
+                s += M[p, i] * VM[p, j]
+            H[i, j] = s
+            H[j, i] = s
 
 
 @njit(cache=True)
@@ -165,28 +150,9 @@ def knot_q(
             for p in range(nx):
                 s += vxx[i, p] * B[p, j]
             VB[i, j] = s
-    for i in range(nx):
-        s = lx[t, i]
-        for p in range(nx):
-            s += A[p, i] * vx[p]
-        Qx[i] = s
-        for j in range(i, nx):
-            s = lxx[t, i, j]
-            for p in range(nx):
-                s += A[p, i] * VA[p, j]
-            Qxx[i, j] = s
-            Qxx[j, i] = s
+    _q_grad_hess(lx[t], lxx[t], A, vx, VA, Qx, Qxx)
+    _q_grad_hess(lu[t], luu[t], B, vx, VB, Qu, Quu)
     for i in range(nu):
-        s = lu[t, i]
-        for p in range(nx):
-            s += B[p, i] * vx[p]
-        Qu[i] = s
-        for j in range(i, nu):
-            s = luu[t, i, j]
-            for p in range(nx):
-                s += B[p, i] * VB[p, j]
-            Quu[i, j] = s
-            Quu[j, i] = s
         for j in range(nx):
             s = lux[t, i, j]
             for p in range(nx):
@@ -290,7 +256,7 @@ def backward_sweep(
             for j in range(nu):
                 Hreg[i, j] = Quu[i, j]
             Hreg[i, i] += mu
-        if not _cholesky(Hreg, L):
+        if not cholesky_lower(Hreg, L):
             return SWEEP_NOT_PD, t
         _chol_solve_neg(L, Qu, k[t])
         _chol_solve_neg_mat(L, Qux, K[t], col)
@@ -362,7 +328,7 @@ def _free_solve(H, clamped, rhs, out, Hf, Lf, col):  # pragma: no cover - compil
             m += 1
     if m == 0:
         return True
-    if not _cholesky(Hf[:m, :m], Lf[:m, :m]):
+    if not cholesky_lower(Hf[:m, :m], Lf[:m, :m]):
         return False
     tmp = col[:m]
     _chol_solve_neg(Lf[:m, :m], tmp, tmp)
