@@ -205,6 +205,28 @@ def test_user_supplied_cost_is_minimised() -> None:
     assert policy_cost(res.policy, robot, cost, 0, X0, 300) == pytest.approx(res.cost, rel=1e-9)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_trial_whose_cost_overflows_is_rejected_without_a_warning(monkeypatch) -> None:
+    """Double pendulum, delta_est = 2: some line-search trials run far enough out that
+    their terminal cost overflows to inf; they are rejected steps, not numpy warnings."""
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import default_task
+
+    infinite = []
+    total = QuadraticCost.total
+
+    def spy(self, k0, xs, us):
+        J = total(self, k0, xs, us)
+        if not np.isfinite(J):
+            infinite.append(J)
+        return J
+
+    monkeypatch.setattr(QuadraticCost, "total", spy)
+    task = default_task("double_pendulum", duration_s=1.0, delta_est=2.0, delta_ctrl=1e-5)
+    run_episode(task, 0)
+    assert infinite, "no trial cost overflowed: the case no longer tests the rejected trial"
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

@@ -19,7 +19,8 @@ Todorov 2014), on the deterministic nominal model ``x_{t+1} = f(x_t, u_t)``:
 4. **Line search** over ``alpha in settings.alphas`` (1, 1/2, ..., 2^-10):
    ``u = clip(u_bar + alpha k + K (x - x_bar))``; a step is accepted when the
    actual cost reduction is at least ``accept_ratio`` times the expected one,
-   ``-(alpha dV1 + alpha^2 dV2)``.
+   ``-(alpha dV1 + alpha^2 dV2)``. A trial whose rollout diverges or whose
+   cost is not finite (it may overflow) is rejected like any other.
 
 Regularisation schedule (documented in :class:`ILQGSettings`): ``mu`` starts
 at ``reg_init``; it is multiplied by ``reg_increase`` (and raised to at least
@@ -367,7 +368,10 @@ class ILQGSolver:
                 kern.affine_offsets(us, xs[:T], K, k, alpha, r_t)
                 if not td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t):
                     continue
-                J_new = self.cost.total(k0, xs_t, us_t)
+                # A trial can stay finite but far enough out that its cost
+                # overflows to inf: a rejected step like any other, not a warning.
+                with np.errstate(over="ignore", invalid="ignore"):
+                    J_new = self.cost.total(k0, xs_t, us_t)
                 if not np.isfinite(J_new):
                     continue
                 expected = -(alpha * dV1 + alpha * alpha * dV2)
