@@ -59,6 +59,24 @@ def _best(fn, repeat):
     return best, out
 
 
+def _crocoddyl_from_rest(solver_cls, problem, T, nu, max_iter):
+    """A closure that runs ``solver_cls`` on ``problem`` from the zero-torque rollout.
+
+    The solver and the initial guess are built here, outside the timing; each
+    call solves again from the same guess and returns the solver.
+    """
+    us0 = [np.zeros(nu)] * T
+    xs0 = problem.rollout(us0)
+    solver = solver_cls(problem)
+    solver.th_stop = TH_STOP
+
+    def run():
+        solver.solve(xs0, us0, max_iter, True)
+        return solver
+
+    return run
+
+
 def _versus(
     name: str, t_ev: float, it_ev: int, cost_ev: float, t_cr: float, it_cr: int, cost_cr: float
 ) -> dict[str, float | int]:
@@ -167,15 +185,7 @@ def main() -> None:
     prob = crocoddyl_problem(
         arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4), np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False
     )
-    us0 = [np.zeros(2)] * T
-    xs0 = prob.rollout(us0)
-    s_fddp = crocoddyl.SolverFDDP(prob)
-    s_fddp.th_stop = TH_STOP
-
-    def croc_arm():
-        s_fddp.solve(xs0, us0, 100, True)
-        return s_fddp
-
+    croc_arm = _crocoddyl_from_rest(crocoddyl.SolverFDDP, prob, T, 2, 100)
     t_cr, s_arm = _best(croc_arm, args.repeat)
     it_ev, it_cr = res.iterations, s_arm.iter
     # Crocoddyl runs its knots on nthreads OpenMP threads by default; evtele is
@@ -246,15 +256,7 @@ def main() -> None:
     s5.solve(x0, T5)
     t_ev5, r5 = _best(lambda: s5.solve(x0, T5), args.repeat)
     prob5 = crocoddyl_problem(ur5, x0, T5, Q, R, Qf, xg, True)
-    u50 = [np.zeros(6)] * T5
-    x50 = prob5.rollout(u50)
-    s_box = crocoddyl.SolverBoxFDDP(prob5)
-    s_box.th_stop = TH_STOP
-
-    def croc_ur5():
-        s_box.solve(x50, u50, 200, True)
-        return s_box
-
+    croc_ur5 = _crocoddyl_from_rest(crocoddyl.SolverBoxFDDP, prob5, T5, 6, 200)
     t_cr5, sc5 = _best(croc_ur5, args.repeat)
     out.update(_versus("ur5", t_ev5, r5.iterations, r5.cost, t_cr5, sc5.iter, sc5.cost))
     out["ur5_qp_solves"] = r5.qp_solves
