@@ -430,7 +430,14 @@ def test_report_verdicts_follow_their_criteria():
     fig8 = [_row8(0.0, 1.0, 0.0), _row8(1e-6, 0.4, 2e-7)]
     win = {
         "est": {"before": 0.01, "during": 0.2, "after": 0.02},
-        "ctrl": {"before": 0.1, "during": 0.3, "after": 0.5},
+        "ctrl": {
+            "before": 0.1,
+            "during": 0.3,
+            "after": 0.5,
+            "late": 0.6,
+            "earlier": 0.2,
+            "late_from_s": 15.0,
+        },
     }
     checks = {
         c.statement: c

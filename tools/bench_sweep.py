@@ -88,14 +88,17 @@ def main() -> None:
     for sm in [s.strip() for s in args.start_methods.split(",") if s.strip()]:
         walln, cpun, recn = _timed(task, keys, n, sm)
         same = recn == rec1
+        # forkserver's workers are the fork server's children, not ours: no rusage
+        cpu_ep = cpun / args.episodes if sm != "forkserver" else None
+        cpu_txt = f"{cpu_ep:.2f} CPU s/episode with start-up" if cpu_ep else "CPU time n/a"
         print(
             f"{n} processes ({sm}): {args.episodes} episodes in {walln:.1f} s = "
-            f"{args.episodes / walln:.3f} episodes/s ({cpun / args.episodes:.2f} CPU s/episode "
-            f"with start-up), speed-up {wall1 / walln:.2f}x, same records: {same}"
+            f"{args.episodes / walln:.3f} episodes/s ({cpu_txt}), "
+            f"speed-up {wall1 / walln:.2f}x, same records: {same}"
         )
         out[f"wall_{n}_cores_{sm}_s"] = walln
         out[f"episodes_per_s_{n}_cores_{sm}"] = args.episodes / walln
-        out[f"cpu_s_per_episode_{n}_cores_{sm}"] = cpun / args.episodes
+        out[f"cpu_s_per_episode_{n}_cores_{sm}"] = cpu_ep
         out[f"speedup_{sm}"] = wall1 / walln
         out[f"same_records_{sm}"] = same
     first = next(k for k in out if k.startswith("episodes_per_s_") and "cores_" in k)

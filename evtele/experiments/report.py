@@ -142,12 +142,21 @@ def paper_checks(
         "during > 2 × before",
     )
     add(
-        "Fig. 6: control updates toward the end of the horizon",
-        "γ_ctrl ramps up late",
+        f"Fig. 6: more policy updates in {d} (high noise)",
+        "rate up in the noisy window",
         f"γ_ctrl per decision: {c['before']:.3f} ({b}, after the first), "
         f"{c['during']:.3f} ({d}), {c['after']:.3f} ({a})",
-        c["after"] > c["before"],
-        "after > before",
+        c["during"] > c["before"],
+        "during > before",
+    )
+    late = f"{c['late_from_s']:g} s on"
+    add(
+        "Fig. 6: control decisions are taken toward the end of the horizon",
+        "γ_ctrl ramps up late",
+        f"γ_ctrl per decision: {c['late']:.3f} (last quarter, {late}) vs "
+        f"{c['earlier']:.3f} (earlier decisions, after the first)",
+        c["late"] > c["earlier"],
+        "last quarter > earlier",
     )
     add(
         "Sec. V: policies are sent far less often than estimates",
@@ -169,7 +178,7 @@ def _ratio(rows, num: str, den: str) -> str:
     s = "n/a"
     if pos:
         w = max(pos, key=lambda r: r[num] / r[den])
-        s = f"{w[num] / w[den]:.3f} (at δ = {w[den]:g})"
+        s = f"{w[num] / w[den]:.6g} (at δ = {w[den]:g})"
     zero = [r[num] for r in rows if r[den] == 0]
     if zero:
         s += f"; at δ = 0: {max(zero):.3g}"

@@ -32,7 +32,13 @@ import numpy as np
 from evtele.experiments.metrics import binned_rate, gamma_matrix, window_mean
 from evtele.experiments.runner import RunStats, run_episodes
 from evtele.experiments.store import EpisodeKey, EpisodeStore, summary_of, task_fingerprint
-from evtele.experiments.sweep import aggregated_columns, aggregated_rows, check_runs, log_line
+from evtele.experiments.sweep import (
+    aggregated_columns,
+    aggregated_rows,
+    check_runs,
+    code_version,
+    log_line,
+)
 from evtele.experiments.tables import RESULT_COLUMNS, result_row, write_csv
 
 __all__ = [
@@ -155,7 +161,12 @@ def fig6_data(task, records: Sequence[dict], bin_s: float = FIG6_BIN_S) -> dict[
 def fig6_windows(
     task, d: dict[str, np.ndarray]
 ) -> tuple[dict[str, dict[str, float]], tuple[str, str, str]]:
-    """Mean trigger rates before, during and after the high-noise window (control: after k = 0)."""
+    """Mean trigger rates before, during and after the high-noise window.
+
+    Control rates leave out the first decision (it always sends); ``ctrl`` also
+    holds ``"late"``, the mean over the last quarter of the decisions, and
+    ``"earlier"``, the mean over the decisions before them (the late ramp of Fig. 6).
+    """
     a, b = _noise_window(task)
     T = task.duration_s
     t_steps = np.arange(len(d["per_step_est"])) * float(d["ts_s"])
@@ -170,6 +181,10 @@ def fig6_windows(
         "during": window_mean(tc, rc, a, b),
         "after": window_mean(tc, rc, b, T + 1.0),
     }
+    n_late = max(1, len(rc) // 4)
+    ctrl["late"] = float(rc[-n_late:].mean()) if len(rc) else float("nan")
+    ctrl["earlier"] = float(rc[:-n_late].mean()) if len(rc) > n_late else float("nan")
+    ctrl["late_from_s"] = float(tc[-n_late]) if len(tc) else float("nan")
     labels = (f"0–{a:g} s", f"{a:g}–{b:g} s", f"{b:g}–{T:g} s")
     return {"est": est, "ctrl": ctrl}, labels
 
@@ -229,6 +244,7 @@ def reproduce(
     out = Path(out_dir)
     plan = ReproducePlan(base, runs, seed0)
     t_start = time.perf_counter()
+    code = code_version()  # of the code the workers import now, not after the run
     stats = run_episodes(
         base,
         plan.all_keys(),
@@ -239,8 +255,9 @@ def reproduce(
         desc="reproduce",
         episode_fn=episode_fn,
     )
+    what = f"reproduce runs={runs} duration_s={base.duration_s:g}"
     with open(Path(out) / "sweep.log", "a") as f:
-        f.write(log_line(stats, f"reproduce runs={runs} duration_s={base.duration_s:g}") + "\n")
+        f.write(log_line(stats, what, code) + "\n")
     if stats.failed:
         key, err = stats.failed[0]
         from evtele.errors import EvteleError
@@ -294,7 +311,9 @@ def reproduce(
     }
     checks = paper_checks(fig7_rows, fig8_rows, windows, window_labels=labels, rates_per_s=rates)
     wall = time.perf_counter() - t_start
-    header = _header(base, plan, stats, wall, variant, ex)
+    walls = np.asarray([s["wall_time_s"] for s in summaries.values()], dtype=float)
+    history = (out / "sweep.log").read_text().splitlines()
+    header = _header(base, plan, stats, wall, variant, ex, walls, history)
     text = render_report(
         checks, header=header, fig7=fig7_rows, fig8=fig8_rows, notes=_notes(variant)
     )
@@ -306,7 +325,14 @@ def reproduce(
 
 
 def _header(
-    task, plan: ReproducePlan, stats: RunStats, wall_s: float, variant: bool, ex: dict
+    task,
+    plan: ReproducePlan,
+    stats: RunStats,
+    wall_s: float,
+    variant: bool,
+    ex: dict,
+    episode_walls: np.ndarray,
+    history: Sequence[str],
 ) -> list[str]:
     a, b = _noise_window(task)
     what = (
@@ -326,9 +352,14 @@ def _header(
         f"Task `{task.name}` ({cfg}); {plan.runs} runs per point, seeds {seeds}; "
         f"task fingerprint `{task_fingerprint(task)}`.",
         "",
-        f"{stats.total} episodes ({stats.skipped} reused from an earlier run, {stats.ran} run "
-        f"now on {stats.jobs} process(es), {stats.episodes_per_s:.2f} episodes/s); "
-        f"this invocation took {wall_s:.0f} s.",
+        f"{stats.total} episodes; this invocation reused {stats.skipped} and ran {stats.ran} "
+        f"on {stats.jobs} process(es) in {wall_s:.0f} s. One episode took "
+        f"{np.mean(episode_walls):.2f} s on average (median {np.median(episode_walls):.2f} s, "
+        f"max {np.max(episode_walls):.2f} s; {np.sum(episode_walls):.0f} s in all).",
+        "",
+        "Runs that filled this folder (`sweep.log`; `code` is the git commit of the workers):",
+        "",
+        *[f"    {line}" for line in history],
         "",
         f"Versions: {vers}." if vers else "",
         "",

@@ -17,6 +17,7 @@ that threshold (the other one as in the task file). The output folder holds
 from __future__ import annotations
 
 import math
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -125,11 +126,32 @@ def _append_log(out: Path, line: str) -> None:
         f.write(line + "\n")
 
 
-def log_line(stats: RunStats, what: str) -> str:
+def code_version() -> str:
+    """``git`` HEAD of the evtele checkout, ``+dirty`` if evtele/ has local changes."""
+    root = Path(__file__).resolve().parents[2]
+    git = ["git", "--no-optional-locks", "-C", str(root)]
+    try:
+        head = subprocess.run(
+            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            [*git, "status", "--porcelain", "--", "evtele"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (head or "unknown") + ("+dirty" if dirty else "")
+
+
+def log_line(stats: RunStats, what: str, code: str | None = None) -> str:
+    """One line of sweep.log: when, what, how many episodes ran or were skipped, code version."""
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
     return (
         f"{stamp} {what}: total={stats.total} skipped={stats.skipped} ran={stats.ran} "
-        f"failed={len(stats.failed)} jobs={stats.jobs} wall_s={stats.wall_s:.1f}"
+        f"failed={len(stats.failed)} jobs={stats.jobs} wall_s={stats.wall_s:.1f} "
+        f"code={code or code_version()}"
     )
 
 
@@ -153,12 +175,12 @@ def run_sweep(
     check_runs(runs, seed0, jobs)
     out = Path(out_dir)
     keys = sweep_keys(task, param, values, runs, seed0)
+    code = code_version()  # of the code the workers import now, not after the sweep
     stats = run_episodes(
         task, keys, out, jobs=jobs, progress=progress, desc=f"sweep {param}", episode_fn=episode_fn
     )
-    _append_log(
-        out, log_line(stats, f"sweep {param}={','.join(repr(v) for v in values)} runs={runs}")
-    )
+    what = f"sweep {param}={','.join(repr(v) for v in values)} runs={runs}"
+    _append_log(out, log_line(stats, what, code))
     summaries = load_summaries(task, keys, out)
     summaries.sort(key=lambda s: (s[param], s["seed"]))
     res_csv = write_csv(out / "results.csv", [result_row(s) for s in summaries], RESULT_COLUMNS)
