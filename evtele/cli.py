@@ -4,7 +4,7 @@
                [--control-law predicted|estimated] [--out DIR]
                [--transport memory|can] [--can-fd] [--bitrate B] [--data-bitrate B]
                [--can-interface virtual|socketcan] [--can-channel CH] [--viz]
-    evtele robots
+    evtele robots [--check]
     evtele demo [--out DIR]
     evtele replay DIR --html FILE
     evtele plot DIR [--png FILE]
@@ -145,7 +145,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_robots(args) -> int:
-    from evtele.robot import available_robots
+    from evtele.robot import available_robots, robot_scope
     from evtele.sim.task import find_tasks
 
     tasks = find_tasks()
@@ -155,7 +155,15 @@ def cmd_robots(args) -> int:
             print(f"  {robot}/{f.name}")
     print("Robots (evtele run --robot NAME; in scope: fixed base, revolute/prismatic joints):")
     for name, src in available_robots().items():
-        print(f"  {name:<28} {src}")
+        if not args.check:
+            print(f"  {name:<28} {src}")
+            continue
+        # Loading is the only sure test of scope, and takes up to seconds per robot:
+        # print each line as soon as it is known.
+        why = robot_scope([name])[name]
+        print(f"  {name:<28} {src:<20} {'in scope' if why is None else 'out: ' + why}", flush=True)
+    if not args.check:
+        print("(evtele robots --check loads each robot and marks it in or out of scope; ~1 min)")
     return 0
 
 
@@ -219,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("robots", help="list robots and task files")
+    p.add_argument("--check", action="store_true", help="load each robot: in or out of scope, why")
     p.set_defaults(func=cmd_robots)
 
     p = sub.add_parser("replay", help="write a self-contained HTML replay of an episode")

@@ -54,6 +54,8 @@ __all__ = [
     "RobotModel",
     "load_robot",
     "available_robots",
+    "in_scope_robots",
+    "robot_scope",
     "Measurement",
     "JointPositionMeasurement",
     "EndEffectorPositionMeasurement",
@@ -309,14 +311,19 @@ def _effort_to_limits(effort: np.ndarray) -> np.ndarray:
     return e
 
 
+_SCOPE_HINT = (
+    "evtele supports fixed-base robots with revolute or prismatic joints only "
+    "(no free-flyer, planar or continuous joints)"
+)
+
+
 def _check_scope(model: pin.Model, name: str) -> None:
     for jid in range(1, model.njoints):
         j = model.joints[jid]
         if j.nq != j.nv:
             raise UnsupportedRobotError(
                 f"robot {name!r}: joint {model.names[jid]!r} ({j.shortname()}) has nq={j.nq} "
-                f"!= nv={j.nv}; evtele supports fixed-base robots with revolute or prismatic "
-                f"joints only (no free-flyer, planar or continuous joints)"
+                f"!= nv={j.nv}; {_SCOPE_HINT}"
             )
 
 
@@ -336,6 +343,40 @@ def available_robots() -> dict[str, str]:
     except ImportError:  # pragma: no cover - dependency is required
         pass
     return out
+
+
+def robot_scope(names: list[str] | None = None) -> dict[str, str | None]:
+    """Whether each robot is in scope: ``None`` if :func:`load_robot` accepts it, else why not.
+
+    ``names`` defaults to every example-robot-data name (``example_robot_data.ROBOTS``).
+    The reason is the one-line message of the :class:`UnsupportedRobotError` or
+    :class:`RobotLoadError` that loading raises, without the robot's name and
+    the general scope statement. Every robot is loaded in full (meshes
+    included), which for all of example-robot-data takes about a minute.
+    """
+    if names is None:
+        import example_robot_data as erd
+
+        names = list(erd.ROBOTS)
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            load_robot(name)
+        except (UnsupportedRobotError, RobotLoadError) as err:
+            msg = str(err).removeprefix(f"robot {name!r}: ").removesuffix(f"; {_SCOPE_HINT}")
+            out[name] = msg
+        else:
+            out[name] = None
+    return out
+
+
+def in_scope_robots() -> list[str]:
+    """example-robot-data names that load with a fixed base and ``nq == nv``, in its order.
+
+    Loads every candidate (about a minute, see :func:`robot_scope`);
+    ``tools/list_robots.py`` keeps the result in ``tests/robots_in_scope.txt``.
+    """
+    return [name for name, why in robot_scope().items() if why is None]
 
 
 def load_robot(
