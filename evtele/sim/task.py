@@ -322,9 +322,15 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
     """A documented default reach task for any robot in scope.
 
     - start: the neutral configuration (all joints at 0, or the URDF's
-      neutral), at rest;
+      neutral), moved into the joint's position limits where it lies outside
+      them, at rest;
     - goal: every joint moved by +0.5 rad (or +0.1 m for a prismatic joint),
-      clipped into the joint's position limits, at rest;
+      or by -0.5 rad (-0.1 m) when + would leave the joint's limits, or to the
+      farther limit when neither fits, at rest. Position limits are kept 5 %
+      of the range inside the URDF's; a joint whose limits are equal (URDF's
+      "unspecified" 0, 0) or whose range is not finite counts as unlimited.
+      Mimic joints are independent joints in the model (Pinocchio loads them
+      unconstrained) and get their own goal;
     - torque limits from the URDF (effort 0 = none);
     - duration 3 s, replanning every 0.5 s, Ts = 0.01 s;
     - noise scaled to the robot: process STD 2e-4 on every state (as in the
@@ -335,18 +341,7 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
     - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's).
     """
     robot = load_robot(robot_name)
-    q0 = robot.neutral_state()[: robot.nq]
-    lo = np.asarray(robot.model.lowerPositionLimit, dtype=float)
-    hi = np.asarray(robot.model.upperPositionLimit, dtype=float)
-    step = np.full(robot.nq, 0.5)
-    for jid in range(1, robot.model.njoints):
-        j = robot.model.joints[jid]
-        if "Prismatic" in j.shortname() or j.shortname().startswith("JointModelP"):
-            step[j.idx_q : j.idx_q + j.nq] = 0.1
-    qg = q0 + step
-    finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
-    margin = 0.05 * (hi - lo)
-    qg[finite] = np.clip(qg[finite], lo[finite] + margin[finite], hi[finite] - margin[finite])
+    q0, qg = _default_start_goal(robot)
     nv, nq = robot.nv, robot.nq
     duration = 3.0
     t = Task(
@@ -374,6 +369,30 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
         source=f"default:{robot_name}",
     )
     return t.with_overrides(**overrides)
+
+
+def _default_start_goal(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """Start and goal configurations ``[nq]`` of :func:`default_task` (see there)."""
+    q0 = robot.neutral_state()[: robot.nq]
+    lo = np.asarray(robot.model.lowerPositionLimit, dtype=float)
+    hi = np.asarray(robot.model.upperPositionLimit, dtype=float)
+    step = np.full(robot.nq, 0.5)
+    for jid in range(1, robot.model.njoints):
+        j = robot.model.joints[jid]
+        if "Prismatic" in j.shortname() or j.shortname().startswith("JointModelP"):
+            step[j.idx_q : j.idx_q + j.nq] = 0.1
+    with np.errstate(over="ignore", invalid="ignore"):  # +-DBL_MAX limits: range is inf
+        span = hi - lo
+    bounded = (span > 0) & np.isfinite(span)
+    a = np.where(bounded, lo + 0.05 * span, -np.inf)
+    b = np.where(bounded, hi - 0.05 * span, np.inf)
+    # Neutral is 0 for every revolute joint even where 0 is outside the limits
+    # (panda joint 4, allegro's thumb): a start there is not a pose of the robot.
+    q0 = np.clip(q0, a, b)
+    up, down = q0 + step, q0 - step
+    farther = np.where(b - q0 >= q0 - a, b, a)
+    qg = np.where(up <= b, up, np.where(down >= a, down, farther))
+    return q0, qg
 
 
 def find_tasks(root: Path = SHIPPED_ROBOTS_DIR) -> dict[str, list[Path]]:
