@@ -303,6 +303,18 @@ def test_records_are_compact_and_refuse_another_task(tmp_path, task):
     assert task_fingerprint(task) == task_fingerprint(task.with_overrides(delta_est=3.0))
 
 
+def test_fingerprint_ignores_fields_at_their_default(task):
+    """A Task field added later with a default must not orphan the stored sweeps."""
+    from dataclasses import field, make_dataclass
+
+    Old = make_dataclass("Old", [("a", float), ("b", dict, field(default_factory=dict))])
+    New = make_dataclass("New", [("a", float), ("b", dict, field(default_factory=dict)),
+                                 ("c", int | None, field(default=None))])  # fmt: skip
+    assert task_fingerprint(Old(1.0)) == task_fingerprint(New(1.0))
+    assert task_fingerprint(New(1.0)) != task_fingerprint(New(1.0, c=3))
+    assert task_fingerprint(Old(1.0)) != task_fingerprint(Old(2.0))
+
+
 def test_a_failing_episode_is_reported_not_stored_and_retried(tmp_path, task):
     keys = [EpisodeKey(1.0, 1e-6, s) for s in range(3)]
     st = run_episodes(task, keys, tmp_path, jobs=1, progress=False, episode_fn=failing_episode)

@@ -225,7 +225,7 @@ def _points(rows: Sequence[Mapping[str, Any]], w: str) -> list[str]:
             f"{r[f'delta_{w}']:g}",
             _pm(r[f"R_{w}_mean"], r[f"R_{w}_se"]),
             _pm(r[f"P_{w}_mean"], r[f"P_{w}_se"], ".4g"),
-            f"{r[f'max_d_{w}']:.4g}",
+            f"{r[f'max_d_{w}']:.6g}",
             f"{r[f'bytes_{w}_mean']:.0f}",
             _pm(r["final_error_mean"], r["final_error_se"], ".3g"),
         ]

@@ -18,7 +18,7 @@ import hashlib
 import json
 import math
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ RECORD_FORMAT = 1
 
 # Fields that do not change what an episode computes (or that the key carries).
 _NOT_FINGERPRINTED = ("delta_est", "delta_ctrl", "source", "description")
+_REQUIRED = object()
 
 
 @dataclass(frozen=True, order=True)
@@ -61,8 +62,24 @@ class EpisodeKey:
 
 
 def task_fingerprint(task) -> str:
-    """A short hash of everything in ``task`` except the thresholds and its file path."""
-    d = {k: v for k, v in asdict(task).items() if k not in _NOT_FINGERPRINTED}
+    """A short hash of everything in ``task`` except the thresholds and its file path.
+
+    Fields at their default value are left out, so that adding a field with a
+    default to :class:`~evtele.sim.task.Task` keeps the stored sweeps valid.
+    """
+    values = asdict(task)
+    d = {}
+    for f in fields(task):
+        if f.name in _NOT_FINGERPRINTED:
+            continue
+        if f.default is not MISSING:
+            default = f.default
+        elif f.default_factory is not MISSING:
+            default = f.default_factory()
+        else:
+            default = _REQUIRED
+        if default is _REQUIRED or values[f.name] != default:
+            d[f.name] = values[f.name]
     text = json.dumps(d, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
