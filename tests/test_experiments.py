@@ -215,6 +215,24 @@ def test_sweep_cli_errors_are_one_line(tmp_path, capsys, extra, msg):
     assert not (tmp_path / "episodes").exists()
 
 
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (
+            ["sweep", "--task", "no/such.toml", "--param", "delta_est", "--values", "1"],
+            "does not exist",
+        ),
+        (["reproduce", "--runs", "0"], "--runs must be >= 1"),
+        (["reproduce", "--runs", "2", "--duration", "-1"], "duration_s"),
+    ],
+)
+def test_reproduce_and_task_errors_are_one_line(tmp_path, capsys, argv, msg):
+    assert cli_main([*argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err, err
+    assert not (tmp_path / "o" / "episodes").exists()
+
+
 # ---------------------------------------------------------------- the sweep
 def test_sweep_writes_records_results_and_aggregates(tmp_path, task):
     res = run_sweep(
