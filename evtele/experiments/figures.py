@@ -16,7 +16,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_fig5", "plot_fig6", "plot_fig7", "plot_fig8", "plot_tradeoff"]
+__all__ = [
+    "fig5_plotter",
+    "plot_fig5",
+    "plot_fig5_fallback",
+    "plot_fig6",
+    "plot_fig7",
+    "plot_fig8",
+    "plot_tradeoff",
+]
 
 _DPI = 110
 _BLACK, _GREY, _RED = "black", "0.55", "tab:red"
@@ -188,14 +196,20 @@ def plot_fig8(
     return plot_tradeoff(delta_ctrl, R_ctrl, P_ctrl, P_ctrl_se, png, which="ctrl", title=title)
 
 
-def plot_fig5(episode_dir: str | Path, png: str | Path) -> Path:
-    """Fig. 5 from an episode folder: the shared ``evtele.viz.plot_episode`` if it
-    exists, else :func:`plot_fig5_fallback` (same six-panel layout)."""
+def fig5_plotter():
+    """``evtele.viz.plot_episode`` (the layout ``evtele plot`` draws) if it exists,
+    else :func:`plot_fig5_fallback` (the same six panels)."""
     try:
         from evtele.viz import plot_episode  # type: ignore[attr-defined]
     except ImportError:
-        return plot_fig5_fallback(episode_dir, png)
-    return Path(plot_episode(Path(episode_dir), Path(png)))
+        return plot_fig5_fallback
+    return plot_episode
+
+
+def plot_fig5(episode_dir: str | Path, png: str | Path, plotter=None) -> Path:
+    """Fig. 5 from an episode folder (``plotter`` as returned by :func:`fig5_plotter`)."""
+    plotter = plotter or fig5_plotter()
+    return Path(plotter(Path(episode_dir), Path(png)))
 
 
 def plot_fig5_fallback(episode_dir: str | Path, png: str | Path) -> Path:

@@ -237,6 +237,11 @@ def reproduce(
     from evtele.experiments.report import paper_checks, render_report
 
     check_runs(runs, seed0, jobs)
+    # Import now what the end needs, so that the parent runs the same code as the
+    # workers it spawns (a tree edited during a long run cannot break the end).
+    import evtele.sim.episode  # noqa: F401
+
+    fig5 = figures.fig5_plotter()
     base = task if task is not None else paper_task()
     variant = duration_s is not None and float(duration_s) != base.duration_s
     if variant:
@@ -299,7 +304,9 @@ def reproduce(
     files["fig6.png"], files["fig7.png"], files["fig8.png"] = (
         out / f"fig{i}.png" for i in (6, 7, 8)
     )
-    files["fig5.png"] = figures.plot_fig5(store.full_dir(plan.example_key), out / "fig5.png")
+    files["fig5.png"] = figures.plot_fig5(
+        store.full_dir(plan.example_key), out / "fig5.png", plotter=fig5
+    )
 
     windows, labels = fig6_windows(base, d6)
     ex = summaries[plan.fig6_keys[0]]

@@ -173,6 +173,8 @@ def run_sweep(
     (see :func:`~evtele.experiments.runner.run_episodes`).
     """
     check_runs(runs, seed0, jobs)
+    import evtele.sim.episode  # noqa: F401  (now: the code the workers get, see reproduce)
+
     out = Path(out_dir)
     keys = sweep_keys(task, param, values, runs, seed0)
     code = code_version()  # of the code the workers import now, not after the sweep
