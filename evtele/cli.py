@@ -40,7 +40,11 @@ def _task_from_args(args):
         task = load_task(p)
     elif args.robot:
         shipped = SHIPPED_ROBOTS_DIR / args.robot / "reach.toml"
-        task = load_task(shipped) if shipped.is_file() and not args.default_task else default_task(args.robot)
+        task = (
+            load_task(shipped)
+            if shipped.is_file() and not args.default_task
+            else default_task(args.robot)
+        )
     else:
         task = load_task(SHIPPED_ROBOTS_DIR / PAPER_TASK)
     return task.with_overrides(
@@ -56,14 +60,17 @@ def _transport_from_args(args, task) -> tuple[str, dict]:
     from evtele.transport import TransportOptions, available_transports
 
     if args.transport not in available_transports():
-        raise EvteleError(
-            f"--transport {args.transport!r} is unknown; available: {', '.join(available_transports())}"
-        )
+        names = ", ".join(available_transports())
+        raise EvteleError(f"--transport {args.transport!r} is unknown; available: {names}")
     if args.float_format is None:
         args.float_format = task.float_format
     opts = TransportOptions.from_args(args).kwargs()
     opts.pop("log_path", None)  # run_episode puts can.log into the output folder
     return args.transport, opts
+
+
+def _held(ok: bool) -> str:
+    return "held" if ok else "VIOLATED"
 
 
 def _print_summary(s: dict, out: Path | None) -> None:
@@ -76,14 +83,20 @@ def _print_summary(s: dict, out: Path | None) -> None:
         ("policies sent (R_ctrl)", f"{s['n_ctrl']} of {s['n_decisions']} ({s['R_ctrl']:.3f})"),
         ("P_est / max d_est", f"{s['P_est']:.4g} / {s['max_d_est']:.4g}"),
         ("P_ctrl / max d_ctrl", f"{s['P_ctrl']:.4g} / {s['max_d_ctrl']:.4g}"),
-        ("Fact 1 / Fact 2", f"{'held' if s['fact1_ok'] else 'VIOLATED'} / {'held' if s['fact2_ok'] else 'VIOLATED'}"),
+        ("Fact 1 / Fact 2", f"{_held(s['fact1_ok'])} / {_held(s['fact2_ok'])}"),
         ("bytes est / ctrl", f"{s['bytes_est']} / {s['bytes_ctrl']}"),
-        ("final error |x_K - x_goal|", f"{s['final_error']:.4g} (start-goal {s['start_goal_distance']:.4g})"),
+        (
+            "final error |x_K - x_goal|",
+            f"{s['final_error']:.4g} (start-goal {s['start_goal_distance']:.4g})",
+        ),
         ("realised cost", f"{s['realized_cost']:.6g}"),
         ("wall time", f"{s['wall_time_s']:.2f} s"),
     ]
-    if "bus_load" in s:
-        rows.append(("bus load", f"{s['bus_load']:.4g}"))
+    if s.get("bus_load") is not None:
+        bus = "CAN FD" if s.get("fd") else "classic CAN"
+        rate = f"{s.get('bitrate', 0) / 1e3:g} kbit/s"
+        where = "measured on the bus" if s.get("transport") == "can" else "modelled"
+        rows.append((f"bus load ({bus} {rate}, {where})", f"{100 * s['bus_load']:.1f} %"))
     rows.append(("rejected messages", s.get("rejected", 0)))
     w = max(len(r[0]) for r in rows)
     for k, v in rows:
@@ -113,7 +126,9 @@ def cmd_run(args) -> int:
             viewer.update(k, x_true, p_hat.mean, p_check.mean, est_sent, ctrl_sent)
 
     try:
-        res = run_episode(task, args.seed, transport=name, transport_options=opts, out_dir=out, on_step=on_step)
+        res = run_episode(
+            task, args.seed, transport=name, transport_options=opts, out_dir=out, on_step=on_step
+        )
     finally:
         if viewer is not None:
             viewer.close()
@@ -122,7 +137,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The paper's scenario end to end: one episode, its plot and replay, and where they are."""
+    """The paper's scenario end to end: one episode, what it saved against periodic
+    communication, its plot and replay, and where they are."""
     from evtele.robot import SHIPPED_ROBOTS_DIR
     from evtele.sim.episode import run_episode
     from evtele.sim.task import load_task
@@ -131,7 +147,19 @@ def cmd_demo(args) -> int:
     task = load_task(SHIPPED_ROBOTS_DIR / PAPER_TASK)
     print(f"evtele demo: {task.description}")
     res = run_episode(task, args.seed, out_dir=out)
-    _print_summary(res.summary, out)
+    s = res.summary
+    _print_summary(s, out)
+    periodic = run_episode(task.with_overrides(delta_est=0.0, delta_ctrl=0.0), args.seed)
+    p = periodic.summary
+    print("  against periodic communication (delta_est = delta_ctrl = 0, same seed):")
+    print(f"    estimates {s['n_est']} vs {p['n_est']}, policies {s['n_ctrl']} vs {p['n_ctrl']}")
+    total, total_p = s["bytes_est"] + s["bytes_ctrl"], p["bytes_est"] + p["bytes_ctrl"]
+    print(
+        f"    bytes {total} vs {total_p} ({100 * (1 - total / total_p):.1f} % saved); "
+        f"final error {s['final_error']:.4g} vs {p['final_error']:.4g}"
+    )
+    if s.get("bus_load") is not None and p.get("bus_load") is not None:
+        print(f"    modelled bus load {100 * s['bus_load']:.1f} % vs {100 * p['bus_load']:.1f} %")
     try:
         from evtele.viz import plot_episode, write_replay_html
 
@@ -139,9 +167,9 @@ def cmd_demo(args) -> int:
         html = write_replay_html(out, out / "replay.html")
         print(f"  plot (paper Fig. 5 layout): {png}")
         print(f"  3D replay (open in a browser): {html}")
-    except ImportError:
-        pass
-    return 0 if (res.summary["fact1_ok"] and res.summary["fact2_ok"]) else 1
+    except ImportError as err:  # the viz extras are dependencies, but say so if missing
+        print(f"  (no plot or replay: {err})")
+    return 0 if (s["fact1_ok"] and s["fact2_ok"]) else 1
 
 
 def cmd_robots(args) -> int:
@@ -199,7 +227,9 @@ def cmd_reproduce(args) -> int:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", help="task file (TOML), e.g. robots/two_link_arm/reach.toml")
     p.add_argument("--robot", help="robot name or URDF path; uses its reach.toml or a default task")
-    p.add_argument("--default-task", action="store_true", help="with --robot: ignore shipped task files")
+    p.add_argument(
+        "--default-task", action="store_true", help="with --robot: ignore shipped task files"
+    )
     p.add_argument("--delta-est", type=float, help="estimation threshold (12); 0 = periodic")
     p.add_argument("--delta-ctrl", type=float, help="control threshold (16); 0 = periodic")
     p.add_argument("--seed", type=int, default=0, help="seed of the episode's random generator")

@@ -106,9 +106,7 @@ class RobotModel:
 
     def __post_init__(self) -> None:
         if self.integrator not in ("euler", "rk4"):
-            raise RobotLoadError(
-                f"integrator {self.integrator!r} is unknown; use 'euler' or 'rk4'"
-            )
+            raise RobotLoadError(f"integrator {self.integrator!r} is unknown; use 'euler' or 'rk4'")
         if not (self.ts_s > 0 and np.isfinite(self.ts_s)):
             raise RobotLoadError(f"ts_s={self.ts_s!r} must be a positive number of seconds")
         # sizes are read on every step of every loop: keep them as plain ints
@@ -259,7 +257,7 @@ class RobotModel:
             Fu = np.empty((self.nx, nv))
             euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu)
             return x_next, Fx, Fu
-        I = np.eye(self.nx)
+        eye = np.eye(self.nx)
         k1, A1, B1 = self._xdot_derivs(x, u)
         x2 = x + 0.5 * dt * k1
         k2, A2, B2 = self._xdot_derivs(x2, u)
@@ -268,14 +266,14 @@ class RobotModel:
         x4 = x + dt * k3
         k4, A4, B4 = self._xdot_derivs(x4, u)
         dk1x, dk1u = A1, B1
-        dk2x = A2 @ (I + 0.5 * dt * dk1x)
+        dk2x = A2 @ (eye + 0.5 * dt * dk1x)
         dk2u = A2 @ (0.5 * dt * dk1u) + B2
-        dk3x = A3 @ (I + 0.5 * dt * dk2x)
+        dk3x = A3 @ (eye + 0.5 * dt * dk2x)
         dk3u = A3 @ (0.5 * dt * dk2u) + B3
-        dk4x = A4 @ (I + dt * dk3x)
+        dk4x = A4 @ (eye + dt * dk3x)
         dk4u = A4 @ (dt * dk3u) + B4
         x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        Fx = I + (dt / 6.0) * (dk1x + 2.0 * dk2x + 2.0 * dk3x + dk4x)
+        Fx = eye + (dt / 6.0) * (dk1x + 2.0 * dk2x + 2.0 * dk3x + dk4x)
         Fu = (dt / 6.0) * (dk1u + 2.0 * dk2u + 2.0 * dk3u + dk4u)
         return x_next, Fx, Fu
 
@@ -431,9 +429,7 @@ def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMo
         raise RobotLoadError(f"URDF file {str(path)!r} does not exist; check the path")
     text = path.read_text(errors="replace")
     if "<robot" not in text:
-        raise RobotLoadError(
-            f"URDF file {str(path)!r} has no <robot> element; is it a URDF?"
-        )
+        raise RobotLoadError(f"URDF file {str(path)!r} has no <robot> element; is it a URDF?")
     try:
         ET.fromstring(path.read_bytes())
     except ET.ParseError as err:
@@ -462,7 +458,9 @@ def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMo
         _log.warning("URDF parser on %s: %s", path, " ".join(native.text.split()))
     pkg_dirs = [str(path.parent), str(path.parent.parent)]
     try:
-        vis = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs)
+        vis = pin.buildGeomFromUrdf(
+            model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs
+        )
         col = pin.buildGeomFromUrdf(
             model, str(path), pin.GeometryType.COLLISION, package_dirs=pkg_dirs
         )
@@ -501,7 +499,9 @@ def _load_erd(name: str) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMode
     import example_robot_data as erd
 
     if name not in erd.ROBOTS:
-        shipped = [d.name for d in SHIPPED_ROBOTS_DIR.iterdir()] if SHIPPED_ROBOTS_DIR.is_dir() else []
+        shipped = (
+            [d.name for d in SHIPPED_ROBOTS_DIR.iterdir()] if SHIPPED_ROBOTS_DIR.is_dir() else []
+        )
         raise RobotLoadError(
             f"robot {name!r} is neither a URDF file, a shipped robot ({', '.join(shipped)}) nor "
             f"an example-robot-data name; run 'evtele robots' to list the names"

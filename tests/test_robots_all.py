@@ -197,3 +197,21 @@ def test_in_scope_list_is_current(refusals_in_background):
     assert not missing, f"{stale}: in scope but not listed: {missing}"
     assert not wrong, f"{stale}: listed but out of scope: {wrong}"
     assert IN_SCOPE == [n for n in erd.ROBOTS if n in IN_SCOPE], f"{stale}: order or duplicates"
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda", "baxter", "double_pendulum", "finger_edu"])
+def test_default_task_reaches_toward_its_goal(name):
+    """On the full 3 s default task the robot ends much nearer its goal than it
+    started: under gravity (the gravity-holding first guess and the running
+    state cost), with torque limits, and for Baxter, whose neutral pose its
+    limits cannot hold (the start is moved)."""
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import default_task as make_default
+
+    task = make_default(name)
+    robot = task.load_robot()
+    q0 = np.asarray(task.x0[: robot.nq])
+    assert np.all(np.abs(robot.gravity_torque(q0)) <= 0.9 * robot.u_max)
+    s = run_episode(task, 0).summary
+    assert s["fact1_ok"] and s["fact2_ok"]
+    assert s["final_error"] < 0.4 * s["start_goal_distance"], (s["final_error"], s)

@@ -295,13 +295,19 @@ def build_setup(
     predictor_r = ExtendedKalmanFilter(robot, None, Q_pred)
     predictor_o = ExtendedKalmanFilter(robot, None, Q_pred)
     cost = QuadraticCost(
-        Q=np.zeros(nx),
+        Q=np.zeros(nx) if task.state_weights is None else np.asarray(task.state_weights),
         R=np.asarray(task.control_weight),
         Qf=np.asarray(task.terminal_weights),
         x_ref=x_goal,
     )
     settings = ILQGSettings(**_solver_settings(task.solver))
-    controller = ILQGController(robot, cost, k_end=K, settings=settings)
+    # First guess of the first solve: the torque that holds the start pose
+    # against gravity (zero for the paper's horizontal arm). From zero torque,
+    # a robot under gravity falls out of its workspace within the horizon.
+    u_hold = np.clip(robot.gravity_torque(x0[: robot.nq]), robot.u_min, robot.u_max)
+    controller = ILQGController(
+        robot, cost, k_end=K, settings=settings, us_init=np.tile(u_hold, (K, 1))
+    )
     opts = dict(transport_options or {})
     opts.setdefault("float_format", task.float_format)
     tr = create_transport(transport, **opts)

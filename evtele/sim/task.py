@@ -64,6 +64,7 @@ class Task:
     control_law: str
     solver: dict = field(default_factory=dict, hash=False)
     u_max: tuple[float, ...] | None = None
+    state_weights: tuple[float, ...] | None = None  # running (x - x_goal) weights; None: 0
     float_format: str = "float32"
     source: str = ""
     description: str = ""
@@ -115,7 +116,11 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "initial_std": (True, "vec"),
         "windows": (False, "list"),
     },
-    "cost": {"control_weight": (True, "vec"), "terminal_weights": (True, "vec")},
+    "cost": {
+        "control_weight": (True, "vec"),
+        "terminal_weights": (True, "vec"),
+        "state_weights": (False, "vec"),
+    },
     "triggers": {
         "delta_est": (True, "float"),
         "delta_ctrl": (True, "float"),
@@ -198,11 +203,15 @@ def _parse(raw: dict, src: str) -> dict[str, Any]:
             raise _err(src, f"noise.windows[{i}]", "must be a table")
         for key in w:
             if key not in _WINDOW_KEYS:
-                raise _err(src, f"noise.windows[{i}].{key}", "unknown key" + _suggest(key, _WINDOW_KEYS))
+                raise _err(
+                    src, f"noise.windows[{i}].{key}", "unknown key" + _suggest(key, _WINDOW_KEYS)
+                )
         for key in ("start_s", "end_s", "scale"):
             if key not in w:
                 raise _err(src, f"noise.windows[{i}].{key}", "missing (required float)")
-        vals = {k: _check_kind(src, f"noise.windows[{i}].{k}", v, _WINDOW_KEYS[k]) for k, v in w.items()}
+        vals = {
+            k: _check_kind(src, f"noise.windows[{i}].{k}", v, _WINDOW_KEYS[k]) for k, v in w.items()
+        }
         windows.append(NoiseWindow(**vals))
     out["noise.windows"] = tuple(windows)
     return out
@@ -228,13 +237,16 @@ def _validate_numbers(t: Task, src: str) -> None:
         if not (v > 0) or not math.isfinite(v):
             raise _err(src, key, f"must be > 0, got {v}")
     if t.duration_s < t.ts_s:
-        raise _err(src, "scenario.duration_s", f"{t.duration_s} is shorter than one step ts_s={t.ts_s}")
+        raise _err(
+            src, "scenario.duration_s", f"{t.duration_s} is shorter than one step ts_s={t.ts_s}"
+        )
     for key, vec, strict in (
         ("noise.process_std", t.process_std, False),
         ("noise.measurement_std", t.measurement_std, True),
         ("noise.initial_std", t.initial_std, True),
         ("cost.control_weight", t.control_weight, False),
         ("cost.terminal_weights", t.terminal_weights, False),
+        ("cost.state_weights", t.state_weights or (), False),
     ):
         bad = [v for v in vec if not (v > 0 if strict else v >= 0) or not math.isfinite(v)]
         if bad:
@@ -242,15 +254,29 @@ def _validate_numbers(t: Task, src: str) -> None:
     if t.integrator not in ("euler", "rk4"):
         raise _err(src, "robot.integrator", f"{t.integrator!r} is unknown; use 'euler' or 'rk4'")
     if t.control_law not in ("predicted", "estimated"):
-        raise _err(src, "control.law", f"{t.control_law!r} is unknown; use 'predicted' (19) or 'estimated' (20)")
+        raise _err(
+            src,
+            "control.law",
+            f"{t.control_law!r} is unknown; use 'predicted' (19) or 'estimated' (20)",
+        )
     if t.measurement not in ("joint_positions", "ee_position"):
-        raise _err(src, "noise.measurement", f"{t.measurement!r} is unknown; use 'joint_positions' or 'ee_position'")
+        raise _err(
+            src,
+            "noise.measurement",
+            f"{t.measurement!r} is unknown; use 'joint_positions' or 'ee_position'",
+        )
     if t.float_format not in ("float32", "float64"):
-        raise _err(src, "wire.float_format", f"{t.float_format!r} is unknown; use 'float32' or 'float64'")
+        raise _err(
+            src, "wire.float_format", f"{t.float_format!r} is unknown; use 'float32' or 'float64'"
+        )
     from evtele.divergence import DIVERGENCES
 
     if t.divergence not in DIVERGENCES:
-        raise _err(src, "triggers.divergence", f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}")
+        raise _err(
+            src,
+            "triggers.divergence",
+            f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}",
+        )
     for w in t.noise_windows:
         if w.end_s < w.start_s or w.scale < 0:
             raise _err(src, "noise.windows", f"window {w} needs end_s >= start_s and scale >= 0")
@@ -267,7 +293,9 @@ def load_task(path: str | Path) -> Task:
     p = Path(path)
     src = str(p)
     if not p.is_file():
-        raise ConfigError(f"task file {src!r} does not exist; run 'evtele robots' to list the shipped tasks")
+        raise ConfigError(
+            f"task file {src!r} does not exist; run 'evtele robots' to list the shipped tasks"
+        )
     try:
         raw = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:
@@ -277,7 +305,9 @@ def load_task(path: str | Path) -> Task:
     if not (v["robot.ts_s"] > 0) or not math.isfinite(v["robot.ts_s"]):
         raise _err(src, "robot.ts_s", f"must be > 0, got {v['robot.ts_s']}")
     try:
-        robot = load_robot(robot_name, ts_s=v["robot.ts_s"], integrator=v.get("robot.integrator", "euler"))
+        robot = load_robot(
+            robot_name, ts_s=v["robot.ts_s"], integrator=v.get("robot.integrator", "euler")
+        )
     except EvteleError as err:
         raise ConfigError(f"task {src}: robot.model: {err}") from err
     nx, nq, nu = robot.nx, robot.nq, robot.nu
@@ -299,6 +329,11 @@ def load_task(path: str | Path) -> Task:
         noise_windows=v["noise.windows"],
         control_weight=_expand(src, "cost.control_weight", v["cost.control_weight"], nu),
         terminal_weights=_expand(src, "cost.terminal_weights", v["cost.terminal_weights"], nx),
+        state_weights=(
+            _expand(src, "cost.state_weights", v["cost.state_weights"], nx)
+            if "cost.state_weights" in v
+            else None
+        ),
         delta_est=v["triggers.delta_est"],
         delta_ctrl=v["triggers.delta_ctrl"],
         divergence=v.get("triggers.divergence", "kl"),
@@ -336,8 +371,15 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
     - noise scaled to the robot: process STD 2e-4 on every state (as in the
       paper), joint-angle measurement STD 0.01, the paper's 50x window over the
       middle third of the episode;
-    - costs: 1e-4 u'u per step, terminal 1e4 on each joint angle and 1e3 on
-      each velocity (the paper's weights);
+    - if the URDF's torque limits cannot hold that start against gravity
+      (Baxter), the start is instead the configuration, of 200 seeded samples
+      inside the limits, with the smallest gravity load;
+    - costs: the paper's weights -- 1e-4 u'u per step, terminal 1e4 on each
+      joint angle and 1e3 on each velocity -- plus a running state cost of 1 on
+      each joint-angle error and 0.01 on each velocity per step. Without it
+      (the paper's arm has none), a robot under gravity with only a terminal
+      cost and cheap torques has many wild local optima, and iLQG from a
+      gravity-holding guess finds one with planned velocities of 100 rad/s;
     - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's).
     """
     robot = load_robot(robot_name)
@@ -360,6 +402,7 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
         noise_windows=(NoiseWindow(duration / 3, 2 * duration / 3, 50.0, True),),
         control_weight=(1e-4,) * nv,
         terminal_weights=(1e4,) * nq + (1e3,) * nv,
+        state_weights=(1.0,) * nq + (0.01,) * nv,
         delta_est=10.0,
         delta_ctrl=1e-6,
         divergence="kl",
@@ -389,10 +432,41 @@ def _default_start_goal(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     # Neutral is 0 for every revolute joint even where 0 is outside the limits
     # (panda joint 4, allegro's thumb): a start there is not a pose of the robot.
     q0 = np.clip(q0, a, b)
+    q0 = _holdable_start(robot, q0, a, b)
     up, down = q0 + step, q0 - step
     farther = np.where(b - q0 >= q0 - a, b, a)
     qg = np.where(up <= b, up, np.where(down >= a, down, farther))
     return q0, qg
+
+
+def _gravity_load(robot: RobotModel, q: np.ndarray) -> float:
+    """Largest ratio of holding torque against gravity to torque limit."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.abs(robot.gravity_torque(q)) / robot.u_max
+    return float(np.nanmax(r)) if r.size else 0.0
+
+
+def _holdable_start(
+    robot: RobotModel, q0: np.ndarray, a: np.ndarray, b: np.ndarray, *, n_tries: int = 200
+) -> np.ndarray:
+    """``q0`` if its torque limits can hold it against gravity (with a 10 % margin),
+    else the seeded sample inside the limits whose gravity load is smallest.
+
+    The neutral pose of some arms (Baxter: shoulder outstretched) needs more
+    holding torque than the URDF allows, and no controller can keep it.
+    """
+    if _gravity_load(robot, q0) <= 0.9:
+        return q0
+    rng = np.random.default_rng(0)
+    lo = np.where(np.isfinite(a), a, q0 - np.pi)
+    hi = np.where(np.isfinite(b), b, q0 + np.pi)
+    best, best_load = q0, _gravity_load(robot, q0)
+    for _ in range(n_tries):
+        q = rng.uniform(lo, hi)
+        load = _gravity_load(robot, q)
+        if load < best_load:
+            best, best_load = q, load
+    return best
 
 
 def find_tasks(root: Path = SHIPPED_ROBOTS_DIR) -> dict[str, list[Path]]:
