@@ -87,8 +87,8 @@ def test_step_jacobians_match_finite_differences(robot_loader, rng, name, integr
         x_next, Fx, Fu = robot.step_derivatives(x, u)
         assert Fx.shape == (robot.nx, robot.nx) and Fu.shape == (robot.nx, robot.nu)
         np.testing.assert_allclose(x_next, robot.step(x, u), rtol=1e-12, atol=1e-12)
-        Fx_fd = central_difference(lambda z: robot.step(z, u), x)
-        Fu_fd = central_difference(lambda w: robot.step(x, w), u)
+        Fx_fd = central_difference(lambda z, u=u: robot.step(z, u), x)
+        Fu_fd = central_difference(lambda w, x=x: robot.step(x, w), u)
         assert_jacobian_close(Fx, Fx_fd, f"{name}/{integrator} df/dx")
         assert_jacobian_close(Fu, Fu_fd, f"{name}/{integrator} df/du")
 

@@ -50,7 +50,11 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("delta_est = 10.0", "delta_est = -1.0", "triggers.delta_est"),
         ("delta_ctrl = 1e-6", "delta_ctrl = -1e-6", "triggers.delta_ctrl"),
         ("process_std = 2e-4", "proces_std = 2e-4", "noise.proces_std"),
-        ("x_goal = [1.5707963267948966, 0.0, 0.0, 0.0]", "x_goal = [1.57, 0.0, 0.0]", "scenario.x_goal"),
+        (
+            "x_goal = [1.5707963267948966, 0.0, 0.0, 0.0]",
+            "x_goal = [1.57, 0.0, 0.0]",
+            "scenario.x_goal",
+        ),
         ("x_goal = [1.5707963267948966, 0.0, 0.0, 0.0]", "", "scenario.x_goal"),
         ('law = "predicted"', 'law = "psychic"', "control.law"),
         ("ts_s = 0.01", "ts_s = 0", "robot.ts_s"),
