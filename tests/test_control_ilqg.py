@@ -207,9 +207,9 @@ def test_user_supplied_cost_is_minimised() -> None:
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_a_trial_whose_cost_overflows_is_rejected_without_a_warning(monkeypatch) -> None:
-    """Double pendulum, delta_est = 2: some line-search trials run far enough out that
-    their terminal cost overflows to inf; they are rejected steps, not numpy warnings."""
-    from evtele.sim.episode import run_episode
+    """Double pendulum under gravity, terminal cost only, cold start from zero torque:
+    some line-search trials run far enough out that their terminal cost overflows to
+    inf; they are rejected steps, not numpy warnings, and the solve goes on."""
     from evtele.sim.task import default_task
 
     infinite = []
@@ -222,9 +222,13 @@ def test_a_trial_whose_cost_overflows_is_rejected_without_a_warning(monkeypatch)
         return J
 
     monkeypatch.setattr(QuadraticCost, "total", spy)
-    task = default_task("double_pendulum", duration_s=1.0, delta_est=2.0, delta_ctrl=1e-5)
-    run_episode(task, 0)
+    task = default_task("double_pendulum")
+    robot = task.load_robot()
+    x0, xg = np.array(task.x0), np.array(task.x_goal)
+    cost = QuadraticCost(Q=np.zeros(4), R=np.full(2, 1e-4), Qf=[1e4, 1e4, 1e3, 1e3], x_ref=xg)
+    res = ILQGSolver(robot, cost, ILQGSettings(max_iterations=20)).solve(x0, 100)
     assert infinite, "no trial cost overflowed: the case no longer tests the rejected trial"
+    assert np.isfinite(res.cost) and res.cost < res.cost_history[0]
 
 
 @pytest.mark.parametrize(
