@@ -11,6 +11,7 @@ import pytest
 from evtele.robot import SHIPPED_ROBOTS_DIR
 from evtele.sim.episode import run_episode
 from evtele.sim.task import NoiseWindow, default_task, load_task
+from evtele.triggers import EstimationTrigger
 
 PAPER = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
 
@@ -188,3 +189,24 @@ def test_episode_files_are_complete(tmp_path):
     ):
         assert key in s, key
     assert not list(tmp_path.glob(".*")), "temporary files left behind"
+
+
+class _MuteTrigger(EstimationTrigger):
+    """A broken trigger that never sends: the episode's own check must catch it."""
+
+    def decide(self, p_hat, p_pred):
+        return False, self.signal(p_hat, p_pred)
+
+
+def test_an_episode_that_breaks_fact1_says_so_loudly(capsys):
+    from evtele.sim.episode import build_setup, run_closed_loop
+
+    setup = build_setup(short_arm_task(delta_est=0.5), seed=0)
+    setup.robot.trigger = _MuteTrigger(0.5, setup.robot.trigger.divergence)
+    res = run_closed_loop(setup)
+    s = res.summary
+    assert not s["fact1_ok"] and s["fact2_ok"]
+    assert s["max_d_est"] > 0.5
+    assert "FACT VIOLATION" in s["violation"]
+    err = capsys.readouterr().err
+    assert "FACT VIOLATION" in err and "fact1_ok=False" in err
