@@ -88,50 +88,35 @@ def paper_checks(
             R == 1.0 and P == 0.0,
             "exactly",
         )
-    add(
-        "Fact 1, Fig. 7: P_est ≤ δ_est at every δ_est",
-        "P_est ≤ δ_est",
-        "largest P_est/δ_est = " + _ratio(fig7, "P_est_mean", "delta_est"),
-        all(r["P_est_mean"] <= r["delta_est"] for r in fig7),
-        "every point",
-    )
-    add(
-        "Fact 1 (14): d_est ≤ δ_est at every step of every run",
-        "guaranteed",
-        "largest d_est/δ_est = " + _ratio(fig7, "max_d_est", "delta_est"),
-        all(r["max_d_est"] <= r["delta_est"] for r in fig7),
-        "every step",
-    )
-    Rs = [r["R_est_mean"] for r in sorted(fig7, key=lambda r: r["delta_est"])]
-    add(
-        "Fig. 7: communication falls as δ_est grows",
-        "R_est decreasing",
-        "R_est = " + ", ".join(f"{v:.3f}" for v in Rs),
-        _non_increasing(Rs),
-        "non-increasing in δ_est",
-    )
-    add(
-        "Fact 2, Fig. 8: P_ctrl ≤ δ_ctrl at every δ_ctrl",
-        "P_ctrl ≤ δ_ctrl",
-        "largest P_ctrl/δ_ctrl = " + _ratio(fig8, "P_ctrl_mean", "delta_ctrl"),
-        all(r["P_ctrl_mean"] <= r["delta_ctrl"] for r in fig8),
-        "every point",
-    )
-    add(
-        "Fact 2 (18): d_ctrl ≤ δ_ctrl at every decision of every run",
-        "guaranteed",
-        "largest d_ctrl/δ_ctrl = " + _ratio(fig8, "max_d_ctrl", "delta_ctrl"),
-        all(r["max_d_ctrl"] <= r["delta_ctrl"] for r in fig8),
-        "every decision",
-    )
-    Rc = [r["R_ctrl_mean"] for r in sorted(fig8, key=lambda r: r["delta_ctrl"])]
-    add(
-        "Fig. 8: policy communication falls as δ_ctrl grows",
-        "R_ctrl decreasing",
-        "R_ctrl = " + ", ".join(f"{v:.3f}" for v in Rc),
-        _non_increasing(Rc),
-        "non-increasing in δ_ctrl",
-    )
+    # The same three checks for each link: the bound on P (per point), the bound
+    # on d (per step or decision), and communication falling with the threshold.
+    for rows, x, fact, fig, eq, unit, what in (
+        (fig7, "est", 1, 7, 14, "step", "communication"),
+        (fig8, "ctrl", 2, 8, 18, "decision", "policy communication"),
+    ):
+        P, d, R, delta = f"P_{x}", f"d_{x}", f"R_{x}", f"δ_{x}"
+        add(
+            f"Fact {fact}, Fig. {fig}: {P} ≤ {delta} at every {delta}",
+            f"{P} ≤ {delta}",
+            f"largest {P}/{delta} = " + _ratio(rows, f"{P}_mean", f"delta_{x}"),
+            all(r[f"{P}_mean"] <= r[f"delta_{x}"] for r in rows),
+            "every point",
+        )
+        add(
+            f"Fact {fact} ({eq}): {d} ≤ {delta} at every {unit} of every run",
+            "guaranteed",
+            f"largest {d}/{delta} = " + _ratio(rows, f"max_{d}", f"delta_{x}"),
+            all(r[f"max_{d}"] <= r[f"delta_{x}"] for r in rows),
+            f"every {unit}",
+        )
+        Rs = [r[f"{R}_mean"] for r in sorted(rows, key=lambda r: r[f"delta_{x}"])]
+        add(
+            f"Fig. {fig}: {what} falls as {delta} grows",
+            f"{R} decreasing",
+            f"{R} = " + ", ".join(f"{v:.3f}" for v in Rs),
+            _non_increasing(Rs),
+            f"non-increasing in {delta}",
+        )
     b, d, a = window_labels
     e, c = fig6_windows["est"], fig6_windows["ctrl"]
     add(
