@@ -1,12 +1,16 @@
 """Messages on the wire and the codec that turns them into bytes.
 
 This module implements the byte layout fixed in ``interfaces/PROTOCOL.md``
-(protocol version 1); that document is the contract, this is one
+(protocol version 2); that document is the contract, this is one
 implementation of it. The robot sends :class:`EstimateMsg` (the Gaussian
 p_hat_{k|k} of Sec. III-A: mean and covariance, the covariance as its upper
 triangle); the operator sends :class:`PolicyMsg` (the time-varying affine
-policy u_k = F_k x_k + r_k of eq. (10), Sec. III-B); a receiver confirms a
-message with an :class:`AckMsg`.
+policy u_k = F_k x_k + r_k of eq. (10), Sec. III-B, valid from its first
+step k0); the link layer confirms a message with an :class:`AckMsg`; the
+nodes confirm what they adopted with a :class:`ReceiptMsg` (the step of the
+estimate or policy, the step at which it took effect, and a digest of the
+predictor), which is what keeps the two predictors in step over a link with
+delay and loss.
 
 Every encoded message carries a version byte, a 16-bit sequence number and a
 CRC-32 trailer. Estimates and policies carry their numbers as float32 or
@@ -40,19 +44,23 @@ __all__ = [
     "EstimateMsg",
     "PolicyMsg",
     "AckMsg",
+    "ReceiptMsg",
+    "ReceiptStatus",
     "Message",
     "Packet",
     "Codec",
     "crc32",
+    "belief_digest",
     "estimate_size",
     "policy_size",
     "ACK_SIZE",
+    "RECEIPT_SIZE",
     "HEADER_SIZE",
     "MAX_U32",
     "REJECT_REASONS",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 FloatFormat: TypeAlias = Literal["float32", "float64"]
 
 HEADER_SIZE = 12  # version, type, seq, flags, nx, nu, reserved, step/k0
@@ -67,6 +75,9 @@ _FLAG_FLOAT64 = 0x01
 _HEADER = struct.Struct("<BBHBBBBI")
 _U32 = struct.Struct("<I")
 _ACK_HEAD = struct.Struct("<BBH")
+# version u8, type u8, seq u16, status u8, reserved u8 x3, step u32, at u32, digest u32
+_RECEIPT = struct.Struct("<BBHB3xIII")
+RECEIPT_SIZE = _RECEIPT.size + CRC_SIZE  # 24
 
 #: Every reason the codec gives for refusing bytes (``WireFormatError.reason``).
 REJECT_REASONS = (
@@ -98,6 +109,8 @@ class MsgType(IntEnum):
 
     ESTIMATE = 0x01
     POLICY = 0x02
+    RECEIPT_ESTIMATE = 0x03  # operator -> robot: an estimate was adopted
+    RECEIPT_POLICY = 0x04  # robot -> operator: a policy took effect (or was refused)
     ACK_ESTIMATE = 0x81
     ACK_POLICY = 0x82
 
@@ -251,7 +264,63 @@ class AckMsg:
         _check_uint(self.seq, "seq", 0xFFFF)
 
 
-Message: TypeAlias = EstimateMsg | PolicyMsg | AckMsg
+class ReceiptStatus(IntEnum):
+    """What a node did with the estimate or policy a :class:`ReceiptMsg` confirms."""
+
+    ADOPTED = 0  # estimate: the operator reset its predictor to it; policy: switched at k0
+    LATE = 1  # policy: arrived after k0, the robot switched at ``at`` > k0
+    REFUSED = 2  # policy: older than the one in use (or unusable); the robot did not switch
+
+
+@dataclass(frozen=True)
+class ReceiptMsg:
+    """A node's confirmation of an estimate (``acked=ESTIMATE``) or a policy (``POLICY``).
+
+    ``step`` identifies what is confirmed: the estimate's step, or the
+    policy's first step k0. ``at`` is when it took effect: the operator's
+    step when it adopted the estimate, or the robot's switch step of the
+    policy. ``digest`` is :func:`belief_digest` of the sender's predictor at
+    step ``at`` (the operator's predictor, or the robot's copy of it), which
+    lets the peer detect that the two predictors disagree.
+    """
+
+    acked: MsgType
+    step: int
+    at: int
+    status: ReceiptStatus = ReceiptStatus.ADOPTED
+    digest: int = 0
+
+    def __post_init__(self) -> None:
+        if self.acked not in (MsgType.ESTIMATE, MsgType.POLICY):
+            raise WireFormatError(
+                f"receipts confirm estimates and policies, not {self.acked!r}", reason="type"
+            )
+        object.__setattr__(self, "acked", MsgType(self.acked))
+        try:
+            object.__setattr__(self, "status", ReceiptStatus(self.status))
+        except ValueError:
+            raise WireFormatError(
+                f"unknown receipt status {self.status!r}", reason="type"
+            ) from None
+        _check_uint(self.step, "step", MAX_U32)
+        _check_uint(self.at, "at", MAX_U32)
+        _check_uint(self.digest, "digest", MAX_U32)
+
+    @property
+    def msg_type(self) -> MsgType:
+        if self.acked == MsgType.ESTIMATE:
+            return MsgType.RECEIPT_ESTIMATE
+        return MsgType.RECEIPT_POLICY
+
+
+def belief_digest(mean: np.ndarray, cov: np.ndarray) -> int:
+    """CRC-32 of a belief's float64 mean and covariance (little-endian, row-major)."""
+    m = np.ascontiguousarray(mean, dtype="<f8")
+    c = np.ascontiguousarray(cov, dtype="<f8")
+    return zlib.crc32(c.tobytes(), zlib.crc32(m.tobytes())) & 0xFFFF_FFFF
+
+
+Message: TypeAlias = EstimateMsg | PolicyMsg | AckMsg | ReceiptMsg
 
 
 @dataclass(frozen=True)
@@ -306,7 +375,15 @@ class Codec:
             head = _ACK_HEAD.pack(PROTOCOL_VERSION, int(msg.acked) | 0x80, msg.seq)
             return head + _U32.pack(crc32(head))
         if seq is None:
-            raise WireFormatError("estimates and policies need a sequence number", reason="dims")
+            raise WireFormatError(
+                "estimates, policies and receipts need a sequence number", reason="dims"
+            )
+        if isinstance(msg, ReceiptMsg):
+            seq = _check_uint(seq, "seq", 0xFFFF)
+            head = _RECEIPT.pack(
+                PROTOCOL_VERSION, msg.msg_type, seq, msg.status, msg.step, msg.at, msg.digest
+            )
+            return head + _U32.pack(crc32(head))
         seq = _check_uint(seq, "seq", 0xFFFF)
         flags = _FLAG_FLOAT64 if self.float_format == "float64" else 0
         if isinstance(msg, EstimateMsg):
@@ -338,6 +415,8 @@ class Codec:
         """Bytes :meth:`encode` produces for ``msg`` (without encoding it)."""
         if isinstance(msg, AckMsg):
             return ACK_SIZE
+        if isinstance(msg, ReceiptMsg):
+            return RECEIPT_SIZE
         if isinstance(msg, EstimateMsg):
             return estimate_size(msg.nx, self.float_format)
         if isinstance(msg, PolicyMsg):
@@ -384,6 +463,18 @@ class Codec:
             _, _, seq = _ACK_HEAD.unpack_from(data)
             ack = AckMsg(MsgType(int(msg_type) & 0x7F), seq)
             return Packet(ack, msg_type, seq, None, n)
+        if msg_type in (MsgType.RECEIPT_ESTIMATE, MsgType.RECEIPT_POLICY):
+            if n != RECEIPT_SIZE:
+                reason = "oversized" if n > RECEIPT_SIZE else "truncated"
+                raise WireFormatError(f"a receipt is {RECEIPT_SIZE} bytes, got {n}", reason=reason)
+            if any(data[5:8]):
+                raise WireFormatError("reserved receipt bytes are not zero", reason="reserved")
+            _, _, seq, status, step, at, digest = _RECEIPT.unpack_from(data)
+            acked = MsgType.ESTIMATE if msg_type == MsgType.RECEIPT_ESTIMATE else MsgType.POLICY
+            if status not in ReceiptStatus._value2member_map_:
+                raise WireFormatError(f"unknown receipt status {status}", reason="type")
+            receipt = ReceiptMsg(acked, step, at, ReceiptStatus(status), digest)
+            return Packet(receipt, msg_type, seq, None, n)
         return self._unpack_numeric(data, msg_type)
 
     def _unpack_numeric(self, data: bytes, msg_type: MsgType) -> Packet:

@@ -316,7 +316,7 @@ def test_memory_inject_rejects_garbage_and_delivers_valid_bytes() -> None:
         assert isinstance(link, MemoryTransport)
         codec = Codec()
         est = EstimateMsg(4, [1.0, 2.0], np.eye(2))
-        link.inject("operator", b"\x01\x02garbage")
+        link.inject("operator", b"\x02\x02garbage")
         link.inject("operator", codec.encode(est, 50)[:-1])
         link.inject("robot", codec.encode(est, 50))  # an estimate sent to the robot
         link.inject("robot", codec.encode(AckMsg(MsgType.ESTIMATE, 9)), ack=True)

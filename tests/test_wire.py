@@ -126,11 +126,11 @@ def test_layout_matches_protocol_md() -> None:
     F = np.arange(2 * 2 * 3, dtype=float).reshape(2, 2, 3)
     r = np.array([[100.0, 101.0], [102.0, 103.0]])
     data = Codec("float32").encode(PolicyMsg(77, F, r), 0x1234)
-    assert data[:16] == bytes([1, 2, 0x34, 0x12, 0, 3, 2, 0]) + struct.pack("<II", 77, 2)
+    assert data[:16] == bytes([2, 2, 0x34, 0x12, 0, 3, 2, 0]) + struct.pack("<II", 77, 2)
     body = np.frombuffer(data[16:-4], "<f4")
     np.testing.assert_array_equal(body, [0, 1, 2, 3, 4, 5, 100, 101, 6, 7, 8, 9, 10, 11, 102, 103])
     est = Codec("float64").encode(EstimateMsg(5, [1.0, 2.0], [[3.0, 4.0], [4.0, 5.0]]), 1)
-    assert est[:12] == bytes([1, 1, 1, 0, 1, 2, 0, 0]) + struct.pack("<I", 5)
+    assert est[:12] == bytes([2, 1, 1, 0, 1, 2, 0, 0]) + struct.pack("<I", 5)
     np.testing.assert_array_equal(np.frombuffer(est[12:-4], "<f8"), [1, 2, 3, 4, 5])
     assert struct.unpack("<I", est[-4:])[0] == crc32(est[:-4])
 
@@ -228,8 +228,9 @@ def test_rule_truncated_and_oversized() -> None:
 
 def test_rule_version_before_crc() -> None:
     good = bytearray(_estimate_bytes())
-    good[0] = 2
-    assert _reason(bytes(good)) == "version"  # a future version may place its CRC elsewhere
+    for version in (1, 3):  # protocol v1 and a future version may place the CRC elsewhere
+        good[0] = version
+        assert _reason(bytes(good)) == "version"
 
 
 def test_rule_crc_detects_every_single_bit_flip() -> None:
@@ -247,7 +248,7 @@ def test_rules_type_reserved_dims() -> None:
         return _reseal(bytes(b))
 
     est = _estimate_bytes()
-    assert _reason(patched(est, 1, 0x03)) == "type"
+    assert _reason(patched(est, 1, 0x05)) == "type"
     assert _reason(patched(est, 1, 0x80)) == "type"
     assert _reason(patched(est, 4, 0x02)) == "reserved"
     assert _reason(patched(est, 7, 0x01)) == "reserved"

@@ -20,7 +20,16 @@ import pytest
 
 from evtele.transport import ids
 from evtele.transport.segmentation import Reassembler
-from evtele.wire import AckMsg, Codec, EstimateMsg, MsgType, PolicyMsg, crc32
+from evtele.wire import (
+    AckMsg,
+    Codec,
+    EstimateMsg,
+    MsgType,
+    PolicyMsg,
+    ReceiptMsg,
+    ReceiptStatus,
+    crc32,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS = ROOT / "interfaces" / "test_vectors"
@@ -41,13 +50,27 @@ def _frames(name: str) -> list[tuple[int, bool, bytes]]:
     return out
 
 
-def _expected(entry: dict[str, Any]) -> EstimateMsg | PolicyMsg | AckMsg:
+def _expected(entry: dict[str, Any]) -> EstimateMsg | PolicyMsg | AckMsg | ReceiptMsg:
     f = entry["fields"]
     if entry["msg_type"] == "ESTIMATE":
         return EstimateMsg(f["step"], f["mean"], f["cov"])
     if entry["msg_type"] == "POLICY":
         return PolicyMsg(f["k0"], f["F"], f["r"])
+    if entry["msg_type"].startswith("RECEIPT"):
+        status = ReceiptStatus[f["status"]]
+        return ReceiptMsg(MsgType[f["acked_type"]], f["step"], f["at"], status, f["digest"])
     return AckMsg(MsgType[f["acked_type"]], f["acked_seq"])
+
+
+# ISO-TP data identifiers, and the link-layer ack each message is answered with
+_DATA_IDS = (ids.EST_DATA, ids.CTRL_DATA, ids.EST_RCPT, ids.CTRL_RCPT)
+_FC_IDS = (ids.EST_FC, ids.CTRL_FC, ids.EST_RCPT_FC, ids.CTRL_RCPT_FC)
+_ACKED_AS = {
+    "ESTIMATE": MsgType.ESTIMATE,
+    "POLICY": MsgType.POLICY,
+    "RECEIPT_ESTIMATE": MsgType.POLICY,  # sent by the operator, acked on its channel
+    "RECEIPT_POLICY": MsgType.ESTIMATE,
+}
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +90,14 @@ def _load_generator() -> ModuleType:
 
 def test_every_message_type_has_vectors() -> None:
     types = {e["msg_type"] for e in INDEX}
-    assert types == {"ESTIMATE", "POLICY", "ACK_ESTIMATE", "ACK_POLICY"}
+    assert types == {
+        "ESTIMATE",
+        "POLICY",
+        "ACK_ESTIMATE",
+        "ACK_POLICY",
+        "RECEIPT_ESTIMATE",
+        "RECEIPT_POLICY",
+    }
     assert {e.get("float_format") for e in INDEX} >= {"float32", "float64"}
     assert any(e["size"] > 4095 for e in INDEX)  # exercises the ISO-TP escape
 
@@ -100,23 +130,27 @@ def test_vector_frames_reassemble_and_decode_with_the_dbc(
     assert all(len(d) == 8 for _, _, d in frames) or bus == "fd"
     data = _hex(entry["file"])
     assembler = Reassembler()
-    payloads = [
-        assembler.feed(d) for can_id, _, d in frames if can_id in (ids.EST_DATA, ids.CTRL_DATA)
-    ]
-    if entry["msg_type"] in ("ESTIMATE", "POLICY"):
+    payloads = [assembler.feed(d) for can_id, _, d in frames if can_id in _DATA_IDS]
+    if entry["msg_type"] in _ACKED_AS:
         assert [p for p in payloads if p is not None] == [data]
         assert not assembler.errors
         ack = frames[-1]
-        assert Codec().decode(ack[2]) == AckMsg(MsgType[entry["msg_type"]], entry["seq"])
+        assert Codec().decode(ack[2]) == AckMsg(_ACKED_AS[entry["msg_type"]], entry["seq"])
     else:
         assert frames[0][2] == data
     for can_id, _, d in frames:
         signals = dbc.get_message_by_frame_id(can_id).decode(d, allow_excess=bus == "fd")
         if can_id in (ids.EST_ACK, ids.CTRL_ACK):
-            assert signals["AckedSeq"] == Codec().unpack(d).seq and signals["Version"] == 1
-        elif can_id in (ids.EST_FC, ids.CTRL_FC):
+            assert signals["AckedSeq"] == Codec().unpack(d).seq and signals["Version"] == 2
+        elif can_id in _FC_IDS:
             assert str(signals["FlowStatus"]) == "ContinueToSend" and signals["BlockSize"] == 0
     first = dbc.get_message_by_frame_id(frames[0][0]).decode(frames[0][2], allow_excess=True)
+    if entry["msg_type"].startswith("RECEIPT"):
+        kind = str(first["PciType"])
+        if kind == "SingleFrame":
+            assert first["SfDlFd"] == entry["size"] and first["SfSeq"] == entry["seq"]
+        else:
+            assert first["FfDl"] == entry["size"] and str(first["FfMsgType"]) == entry["msg_type"]
     if entry["msg_type"] in ("ESTIMATE", "POLICY"):
         kind = str(first["PciType"])
         if kind == "SingleFrame":
@@ -151,6 +185,10 @@ def test_dbc_identifiers_and_senders_match_the_code(dbc: cantools.database.Datab
         ids.CTRL_DATA: ("CTRL_DATA", "OPERATOR"),
         ids.CTRL_FC: ("CTRL_FC", "ROBOT"),
         ids.CTRL_ACK: ("CTRL_ACK", "ROBOT"),
+        ids.EST_RCPT: ("EST_RCPT", "OPERATOR"),
+        ids.EST_RCPT_FC: ("EST_RCPT_FC", "ROBOT"),
+        ids.CTRL_RCPT: ("CTRL_RCPT", "ROBOT"),
+        ids.CTRL_RCPT_FC: ("CTRL_RCPT_FC", "OPERATOR"),
     }
     assert set(by_id) == set(expected) == set(ids.PROTOCOL_IDS)
     for frame_id, (name, sender) in expected.items():

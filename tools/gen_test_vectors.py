@@ -40,12 +40,32 @@ from evtele.wire import (  # noqa: E402
     Message,
     MsgType,
     PolicyMsg,
+    ReceiptMsg,
+    ReceiptStatus,
     crc32,
 )
 
 DEFAULT_OUT = ROOT / "interfaces" / "test_vectors"
-_DATA_ID = {MsgType.ESTIMATE: ids.EST_DATA, MsgType.POLICY: ids.CTRL_DATA}
-_FC_ID = {MsgType.ESTIMATE: ids.EST_FC, MsgType.POLICY: ids.CTRL_FC}
+_DATA_ID = {
+    MsgType.ESTIMATE: ids.EST_DATA,
+    MsgType.POLICY: ids.CTRL_DATA,
+    MsgType.RECEIPT_ESTIMATE: ids.EST_RCPT,
+    MsgType.RECEIPT_POLICY: ids.CTRL_RCPT,
+}
+_FC_ID = {
+    MsgType.ESTIMATE: ids.EST_FC,
+    MsgType.POLICY: ids.CTRL_FC,
+    MsgType.RECEIPT_ESTIMATE: ids.EST_RCPT_FC,
+    MsgType.RECEIPT_POLICY: ids.CTRL_RCPT_FC,
+}
+# the link-layer ack answers the sender's channel: the operator's receipts are acked like
+# its policies, the robot's like its estimates
+_ACK_OF = {
+    MsgType.ESTIMATE: MsgType.ESTIMATE,
+    MsgType.POLICY: MsgType.POLICY,
+    MsgType.RECEIPT_ESTIMATE: MsgType.POLICY,
+    MsgType.RECEIPT_POLICY: MsgType.ESTIMATE,
+}
 _ACK_ID = {MsgType.ESTIMATE: ids.EST_ACK, MsgType.POLICY: ids.CTRL_ACK}
 
 
@@ -86,6 +106,18 @@ def _vectors() -> list[tuple[str, Message, int, str]]:
         ("policy_nx4_nu2_m103_f32", pol103, 2, "float32"),
         ("ack_estimate_seq1", AckMsg(MsgType.ESTIMATE, 1), 1, "float32"),
         ("ack_policy_seq65535", AckMsg(MsgType.POLICY, 65535), 65535, "float32"),
+        (
+            "receipt_estimate_seq7",
+            ReceiptMsg(MsgType.ESTIMATE, 1234, 1236, ReceiptStatus.ADOPTED, 0xDEADBEEF),
+            7,
+            "float32",
+        ),
+        (
+            "receipt_policy_late_seq65534",
+            ReceiptMsg(MsgType.POLICY, 300, 305, ReceiptStatus.LATE, 0),
+            65534,
+            "float32",
+        ),
     ]
 
 
@@ -105,8 +137,9 @@ def _exchange(msg_type: MsgType, payload: bytes, seq: int, fd: bool) -> list[str
     if len(data_frames) > 1:  # multi-frame: the receiver answers the first frame
         lines.append(_frame_line(_FC_ID[msg_type], profile.flow_control(), fd))
         lines += [_frame_line(_DATA_ID[msg_type], f, fd) for f in data_frames[1:]]
-    ack = Codec().encode(AckMsg(msg_type, seq))
-    lines.append(_frame_line(_ACK_ID[msg_type], ack, fd))
+    acked = _ACK_OF[msg_type]
+    ack = Codec().encode(AckMsg(acked, seq))
+    lines.append(_frame_line(_ACK_ID[acked], ack, fd))
     return lines
 
 
@@ -128,6 +161,14 @@ def _fields(msg: Message) -> dict[str, object]:
             "nu": msg.nu,
             "F": msg.F.tolist(),
             "r": msg.r.tolist(),
+        }
+    if isinstance(msg, ReceiptMsg):
+        return {
+            "acked_type": msg.acked.name,
+            "step": msg.step,
+            "at": msg.at,
+            "status": msg.status.name,
+            "digest": msg.digest,
         }
     return {"acked_type": msg.acked.name, "acked_seq": msg.seq}
 
@@ -167,8 +208,9 @@ def generate(out: Path) -> list[Path]:
                 ],
             }
         else:
-            entry["float_format"] = fmt
-            msg_type = MsgType.ESTIMATE if isinstance(msg, EstimateMsg) else MsgType.POLICY
+            msg_type = codec.unpack(data).msg_type
+            if not isinstance(msg, ReceiptMsg):
+                entry["float_format"] = fmt
             frame = {
                 "classic": _exchange(msg_type, data, seq, False),
                 "fd": _exchange(msg_type, data, seq, True),

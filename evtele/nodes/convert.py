@@ -36,7 +36,11 @@ def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
 
 
 def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaussian | None:
-    """The belief in ``msg`` if it is an estimate the operator can use at step ``k``."""
+    """The belief in ``msg`` if it is an estimate the operator can use at step ``k``.
+
+    An estimate of an earlier step is usable (protocol v2: the operator
+    re-propagates it); one from a later step than ``k`` is not.
+    """
     if not isinstance(msg, EstimateMsg):
         counters.reject("unexpected_type")
         return None
@@ -45,8 +49,8 @@ def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaus
     if mean.shape != (n,) or cov.shape != (n, n):
         counters.reject("wrong_dimension")
         return None
-    if int(msg.step) != k:
-        counters.reject("wrong_step")
+    if int(msg.step) > k:
+        counters.reject("future_step")
         return None
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         counters.reject("non_finite")
@@ -56,7 +60,7 @@ def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaus
     except np.linalg.LinAlgError:
         counters.reject("covariance_not_pd")
         return None
-    return Gaussian(mean, cov, k)
+    return Gaussian(mean, cov, int(msg.step))
 
 
 def policy_msg(policy) -> PolicyMsg:
@@ -94,7 +98,11 @@ def policy_from_wire(msg: PolicyMsg, u_min: np.ndarray, u_max: np.ndarray) -> Af
 def policy_from_msg(
     msg, nx: int, nu: int, u_min: np.ndarray, u_max: np.ndarray, k: int, counters: NodeCounters
 ) -> AffinePolicy | None:
-    """The policy in ``msg`` if the robot can run it from step ``k``."""
+    """The policy in ``msg`` if the robot can run it (received at step ``k``).
+
+    A policy may start in the future: it takes effect at its first step
+    ``k0`` (protocol v2); whether it arrived in time is the node's business.
+    """
     if not isinstance(msg, PolicyMsg):
         counters.reject("unexpected_type")
         return None
@@ -102,9 +110,6 @@ def policy_from_msg(
     r = np.asarray(msg.r, dtype=float)
     if F.ndim != 3 or F.shape[1:] != (nu, nx) or r.shape != (F.shape[0], nu) or F.shape[0] < 1:
         counters.reject("wrong_dimension")
-        return None
-    if int(msg.k0) > k:
-        counters.reject("wrong_step")
         return None
     if not (np.all(np.isfinite(F)) and np.all(np.isfinite(r))):
         counters.reject("non_finite")

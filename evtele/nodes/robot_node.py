@@ -1,22 +1,47 @@
-"""The robot side of Fig. 3(b).
+"""The robot side of Fig. 3(b), as a state machine with one step in two phases.
 
-Per step ``k`` (see :mod:`evtele.sim.episode` for the whole order):
+A node never touches a transport or a clock: the simulator (or a live
+runner) hands it what arrived and sends what it returns. The robot's step
+``k`` has two phases, because the plant sits between them:
 
-- :meth:`RobotNode.sense` -- run the estimator E on ``y_k`` (measurement update),
-  compare ``p_hat_{k|k}`` with the copy of the operator's predictor, and send
-  the estimate iff ``d_est >= delta_est`` (12); on sending, both the copy and
-  the robot's own estimate are set to the message as it was decoded, so that
-  the robot, its copy and the operator hold the same numbers (with a float32
-  wire this removes the rounding from Fact 1, which then holds exactly).
-- :meth:`RobotNode.act` -- take a policy that arrived (15) and compute
-  ``u_k = pi~(k, x_check_k)`` (19) or, as an option, ``pi~(k, x_hat_{k|k})`` (20).
-- :meth:`RobotNode.propagate` -- time-update the estimator with the applied
-  input and the predictor copy with the input the operator can compute,
-  ``pi~(k, x_check_k)``.
+- :meth:`RobotNode.sense` (order of events, steps 1-2) -- take what arrived,
+  run the estimator E on ``y_k`` (measurement update), compare ``p_hat_{k|k}``
+  with the copy of the operator's predictor and send the estimate iff
+  ``d_est >= delta_est`` (12).
+- :meth:`RobotNode.act` (steps 5-6) -- take what arrived (policies (15),
+  receipts), compute ``u_k = pi~(k, x_check_k)`` (19) or, as an option,
+  ``pi~(k, x_hat_{k|k})`` (20), and propagate the estimator with ``u_k`` and
+  the predictor copies with the input the operator can compute.
+
+Protocol v2 (``interfaces/PROTOCOL.md``), for a link with delay and loss:
+
+- The robot keeps two copies of the operator's predictor. ``p_check`` is
+  what the operator is *known* to hold: it is rebuilt only when a receipt
+  says the operator adopted an estimate, from that estimate along the policy
+  timeline (:func:`~evtele.nodes.timeline.repropagate`), exactly as the
+  operator rebuilt it. The trigger compares with it, so an estimate that is
+  lost is followed by another one. ``p_pending`` is what the operator will
+  hold once the newest estimate sent arrives; law (19) uses it, so the
+  input the robot applies is the one the operator's predictor will assume.
+  On an ideal link both are the estimate just sent, as in the paper.
+- While an estimate is unconfirmed and ``p_pending`` still describes
+  ``p_hat`` within ``delta_est``, the trigger waits ``retransmit_after``
+  steps for the receipt before it sends again.
+- A policy takes effect at its first step ``k0``; one that arrives after
+  ``k0`` takes effect at once (``LATE``), one older than the policy in use is
+  refused (``REFUSED``); every policy is answered with a receipt that says
+  which, so the operator can correct its record. Before the first policy
+  takes effect the robot applies zero torque, and the predictors know it.
+- A receipt carries a digest of the operator's predictor at the step it
+  adopted the estimate; when the robot's own rebuild disagrees, the robot has
+  detected a desync: it repeats its last policy receipt and sends an
+  estimate at once, until a receipt's digest agrees again.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -24,27 +49,43 @@ import numpy as np
 from evtele.errors import ConfigError
 from evtele.estimation.base import Estimator
 from evtele.estimation.belief import Gaussian
-from evtele.nodes.base import NodeCounters
+from evtele.nodes.base import DesyncEvent, NodeCounters, identity_wire
 from evtele.nodes.convert import belief_from_msg, estimate_msg, policy_from_msg
+from evtele.nodes.timeline import PolicyTimeline, repropagate
 from evtele.triggers import EstimationTrigger
+from evtele.wire import (
+    EstimateMsg,
+    Message,
+    MsgType,
+    PolicyMsg,
+    ReceiptMsg,
+    ReceiptStatus,
+    belief_digest,
+)
 
-__all__ = ["RobotNode", "ControlLaw", "sent_bytes"]
+__all__ = ["RobotNode", "ControlLaw", "SenseResult"]
 
 ControlLaw = Literal["predicted", "estimated"]
 
 
-def sent_bytes(endpoint) -> int:
-    """Size on the wire of the endpoint's last message (0 if it keeps no record)."""
-    rec = getattr(endpoint, "last_sent", None)
-    return 0 if rec is None else int(rec.payload_bytes)
+@dataclass(frozen=True)
+class SenseResult:
+    """What :meth:`RobotNode.sense` decided at step ``k``."""
+
+    gamma: bool  # an estimate is sent (12)
+    d_trigger: float  # d_est(p_hat_{k|k}, p_check_k) that the trigger compared
+    retransmission: bool  # sent while an earlier estimate was still unconfirmed
+    outbox: tuple[Message, ...]
 
 
 class RobotNode:
-    """Estimator, predictor copy, estimation trigger and policy execution.
+    """Estimator, predictor copies, estimation trigger and policy execution.
 
     ``estimator`` is the robot's filter E (it may know noise the operator does
     not); ``predictor`` is the operator's predictor model, of which the robot
-    keeps an exact copy. ``endpoint`` is this node's side of a transport.
+    keeps copies. ``wire_image`` maps a message to what the peer decodes
+    (float32 rounding, a symmetrised covariance); the robot keeps that, so
+    both sides hold the same numbers.
     """
 
     def __init__(
@@ -52,76 +93,200 @@ class RobotNode:
         estimator: Estimator,
         predictor: Estimator,
         trigger: EstimationTrigger,
-        endpoint,
         belief0: Gaussian,
         *,
         u_min: np.ndarray,
         u_max: np.ndarray,
         control_law: ControlLaw = "predicted",
+        wire_image: Callable[[Message], Message] = identity_wire,
+        retransmit_after: int = 1,
     ) -> None:
         if control_law not in ("predicted", "estimated"):
             raise ConfigError(
                 f"control_law={control_law!r}: use 'predicted' (19) or 'estimated' (20)"
             )
+        if retransmit_after < 1:
+            raise ConfigError(f"retransmit_after={retransmit_after!r} must be >= 1 step")
         self.estimator = estimator
         self.predictor = predictor
         self.trigger = trigger
-        self.endpoint = endpoint
         self.control_law = control_law
+        self.wire_image = wire_image
+        self.retransmit_after = int(retransmit_after)
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.nu = self.u_min.shape[0]
         self.p_hat: Gaussian = belief0  # p_hat_{k|k-1} before sense(), p_hat_{k|k} after
-        self.p_check: Gaussian = belief0  # copy of the operator's predictor
-        self.policy = None  # pi~, the policy in use (15)
+        self.p_check: Gaussian = belief0  # the operator's predictor as the robot knows it
+        self.p_pending: Gaussian = belief0  # ... as it will be once the newest estimate lands
+        self.timeline = PolicyTimeline(self.nu)  # what the robot ran: the truth
         self.counters = NodeCounters()
-        self.last_msg_bytes = 0
+        self.desync_events: list[DesyncEvent] = []
+        self._unconfirmed: dict[int, Gaussian] = {}  # step -> estimate sent, no receipt yet
+        self._newest_sent: int | None = None
+        self._receipts: dict[int, ReceiptMsg] = {}  # policy k0 -> the receipt sent for it
+        self._desync_since: int | None = None
+        self._resync_due = False
 
-    # ---------------------------------------------------------------- step 2
-    def sense(self, k: int, y: np.ndarray) -> tuple[bool, float]:
-        """EKF update with ``y_k`` and the estimation trigger (12).
+    # ------------------------------------------------------------ state
+    @property
+    def policy(self):
+        """The newest policy on the robot (it may take effect only at its k0)."""
+        last = self.timeline.last
+        return None if last is None else last.policy
 
-        Returns ``(gamma_est, d_est_trigger)``.
-        """
+    @property
+    def estimate_in_flight(self) -> bool:
+        """An estimate was sent and the robot has no receipt for it yet."""
+        return bool(self._unconfirmed)
+
+    @property
+    def in_desync(self) -> bool:
+        return self._desync_since is not None
+
+    # ---------------------------------------------------------- phase A
+    def sense(self, k: int, y: np.ndarray, inbox: Sequence[Message] = ()) -> SenseResult:
+        """Steps 1-2: what arrived, the measurement update with ``y_k`` and the trigger (12)."""
+        out: list[Message] = []
+        self._take(k, inbox, out)
         self.p_hat = self.estimator.update(self.p_hat, y)
         gamma, d = self.trigger.decide(self.p_hat, self.p_check)
-        self.last_msg_bytes = 0
+        if gamma and self._unconfirmed and not self._resync_due:
+            # Wait for the receipt while the estimate in flight still describes p_hat.
+            waited = k - (self._newest_sent if self._newest_sent is not None else k)
+            if (
+                waited < self.retransmit_after
+                and not self.trigger.decide(self.p_hat, self.p_pending)[0]
+            ):
+                gamma = False
+        if self._resync_due:
+            gamma = True
+            self._resync_due = False
+        retransmission = False
         if gamma:
-            on_wire = self.endpoint.send(estimate_msg(self.p_hat))
-            self.last_msg_bytes = sent_bytes(self.endpoint)
-            decoded = belief_from_msg(on_wire, self.p_hat.n)
+            retransmission = bool(self._unconfirmed)
+            msg = self.wire_image(estimate_msg(self.p_hat))
+            assert isinstance(msg, EstimateMsg)
+            decoded = belief_from_msg(msg, self.p_hat.n)
             self.p_hat = decoded
-            self.p_check = decoded
+            self.p_pending = decoded
+            self._unconfirmed[k] = decoded
+            self._newest_sent = k
             self.counters.sent += 1
-        return gamma, d
+            if retransmission:
+                self.counters.retransmissions += 1
+            out.append(msg)
+        return SenseResult(bool(gamma), float(d), retransmission, tuple(out))
 
-    # ---------------------------------------------------------------- step 5
-    def receive(self, k: int) -> bool:
-        """Take the newest valid policy that arrived; returns whether one did."""
-        got = False
-        for msg in self.endpoint.receive():
-            pol = policy_from_msg(
-                msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters
-            )
-            if pol is not None:
-                self.policy = pol
-                self.counters.received += 1
-                got = True
-        return got
+    # ---------------------------------------------------------- phase B
+    def act(self, k: int, inbox: Sequence[Message] = ()) -> tuple[np.ndarray, tuple[Message, ...]]:
+        """Steps 5-6: take policies and receipts, return ``u_k`` (19)/(20) and what to send."""
+        out = self.receive(k, inbox)
+        u = self.applied_input(k)
+        self.propagate(u)
+        return u, out
+
+    def receive(self, k: int, inbox: Sequence[Message]) -> tuple[Message, ...]:
+        """Step 5, first half: take policies (15) and receipts; returns what to send."""
+        out: list[Message] = []
+        self._take(k, inbox, out)
+        return tuple(out)
+
+    def applied_input(self, k: int) -> np.ndarray:
+        """``u_k``: law (19) on the pending copy, or (20) on ``x_hat_{k|k}``."""
+        if self.control_law == "estimated" and self.timeline.policy_at(k) is not None:
+            return self.timeline.input(k, self.p_hat.mean)
+        return self.timeline.input(k, self.p_pending.mean)
 
     def input_for_predictor(self, k: int) -> np.ndarray:
-        """``pi~(k, x_check_k)``: the input that the operator can compute too (19)."""
-        if self.policy is None:
-            return np.zeros(self.nu)
-        return self.policy(k, self.p_check.mean)
+        """``pi~(k, x_check_k)`` on the known copy: the input the operator's predictor uses."""
+        return self.timeline.input(k, self.p_check.mean)
 
-    def act(self, k: int) -> np.ndarray:
-        """The input ``u_k`` applied to the plant, by law (19) or (20)."""
-        if self.control_law == "estimated" and self.policy is not None:
-            return self.policy(k, self.p_hat.mean)
-        return self.input_for_predictor(k)
-
-    # ---------------------------------------------------------------- step 6
-    def propagate(self, u_applied: np.ndarray, u_pred: np.ndarray) -> None:
+    def propagate(self, u_applied: np.ndarray) -> None:
+        """Step 6: the estimator with ``u_k``; each copy with ``pi~(k, its own mean)``."""
+        k = self.p_check.k
+        same = self.p_pending is self.p_check
         self.p_hat = self.estimator.predict(self.p_hat, u_applied)
-        self.p_check = self.predictor.predict(self.p_check, u_pred)
+        self.p_check = self.predictor.predict(self.p_check, self.input_for_predictor(k))
+        if same:
+            self.p_pending = self.p_check
+        else:
+            u_pend = self.timeline.input(k, self.p_pending.mean)
+            self.p_pending = self.predictor.predict(self.p_pending, u_pend)
+
+    # ------------------------------------------------------- receiving
+    def _take(self, k: int, inbox: Sequence[Message], out: list[Message]) -> None:
+        for msg in inbox:
+            if isinstance(msg, ReceiptMsg) and msg.acked == MsgType.ESTIMATE:
+                self._on_estimate_receipt(k, msg, out)
+            elif isinstance(msg, PolicyMsg):
+                self._on_policy(k, msg, out)
+            else:
+                self.counters.reject("unexpected_type")
+
+    def _on_policy(self, k: int, msg: PolicyMsg, out: list[Message]) -> None:
+        pol = policy_from_msg(msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters)
+        if pol is None:
+            return
+        k0 = int(msg.k0)
+        earlier = self._receipts.get(k0)
+        if earlier is not None:  # the operator repeats a policy whose receipt it missed
+            self.counters.reject("duplicate")
+            out.append(earlier)
+            return
+        last = self.timeline.last
+        if last is not None and k0 <= last.k0:
+            status, k_sw = ReceiptStatus.REFUSED, k
+            self.counters.reject("superseded")
+        else:
+            self.counters.received += 1
+            if k0 >= k:
+                status, k_sw = ReceiptStatus.ADOPTED, k0
+            else:
+                status, k_sw = ReceiptStatus.LATE, k
+                self.counters.late_policies += 1
+            self.timeline.add(k0, k_sw, pol)
+        receipt = ReceiptMsg(MsgType.POLICY, k0, k_sw, status, 0)
+        self._receipts[k0] = receipt
+        out.append(receipt)
+
+    def _on_estimate_receipt(self, k: int, msg: ReceiptMsg, out: list[Message]) -> None:
+        base = self._unconfirmed.get(int(msg.step))
+        if base is None:
+            self.counters.reject("unexpected_receipt")
+            return
+        self.counters.receipts += 1
+        for step in [s for s in self._unconfirmed if s <= msg.step]:
+            del self._unconfirmed[step]
+        seen: list[Gaussian] = []
+
+        def visit(b: Gaussian) -> None:
+            if b.k == msg.at:
+                seen.append(b)
+
+        self.p_check = repropagate(self.predictor, base, k, self.timeline, visit=visit)
+        if not self._unconfirmed:
+            self.p_pending = self.p_check
+        agrees = bool(seen) and belief_digest(seen[0].mean, seen[0].cov) == msg.digest
+        if not seen:
+            # the operator adopted it at a step the robot has not reached: cannot happen
+            # with one clock; treat it as a disagreement
+            agrees = False
+        if agrees:
+            if self._desync_since is not None:
+                self.desync_events.append(DesyncEvent("robot", self._desync_since, k))
+                self._desync_since = None
+            return
+        if self._desync_since is None:
+            self._desync_since = int(msg.at)
+            self.counters.desyncs_detected += 1
+        self._resync_due = True
+        last = self.timeline.last
+        if last is not None and last.k0 in self._receipts:
+            out.append(self._receipts[last.k0])
+
+    def close_events(self, k_end: int) -> None:
+        """End an open desync at the end of the episode (it is then unresolved)."""
+        if self._desync_since is not None:
+            self.desync_events.append(DesyncEvent("robot", self._desync_since, k_end, False))
+            self._desync_since = None

@@ -1,33 +1,43 @@
 """One closed-loop episode of the event-based architecture (Fig. 3).
 
 Order of events within one step ``k`` (the same in the code below, the README
-and the tests):
+and the tests). Each node carries its own part in one step method; the
+simulator hands them what the link delivered and gives the link what they
+return:
 
 1. The plant gives ``y_k``.
-2. The robot runs its EKF measurement update and the estimation trigger (12),
-   and sends ``p_hat_{k|k}`` if triggered.
-3. The operator processes the received estimate: its predictor ``p_check_k``
-   is reset to it (11).
+2. The robot (:meth:`RobotNode.sense`, at ``k Ts``) runs its EKF measurement
+   update and the estimation trigger (12), and sends ``p_hat_{k|k}`` if
+   triggered.
+3. The operator (:meth:`OperatorNode.step`, at ``k Ts + Ts/3``) takes what
+   arrived: its predictor ``p_check_k`` is reset to a received estimate (11),
+   re-propagated to ``k`` if it is late, and a receipt goes back.
 4. If ``k`` is a decision step (every replanning period, starting at 0), the
    operator replans from ``x_check_k``, runs the control trigger (16)-(17), and
-   sends the policy if triggered.
-5. The robot receives the policy (15) and applies ``u_k`` by (19) (or (20)).
-6. Both predictors -- the operator's and the robot's copy -- propagate with
+   sends the policy if triggered (valid from the step it can arrive by).
+5. The robot (:meth:`RobotNode.act`, at ``k Ts + 2Ts/3``) takes what arrived
+   (policies (15), receipts) and applies ``u_k`` by (19) (or (20)).
+6. Both predictors -- the operator's and the robot's copies -- propagate with
    the input the operator can compute itself, ``u = pi~(k, x_check_k)``; the
    robot's EKF propagates with the applied input; the plant moves on.
 
-After steps 2 and 4 the simulator waits for the transport to deliver what was
-sent (``Transport.sync``): a lockstep simulation of a link without delay, as
-the paper assumes.
+The link (:mod:`evtele.transport.link`) decides when what a node sent is
+delivered: the ideal link before the next phase, as the paper assumes; the
+timed link after its bus time, latency and jitter, or never.
 
-Facts 1 and 2 are checked on every step from what the nodes hold, and the
-operator's predictor is compared bit for bit with the robot's copy. An
-episode that violates either Fact says so on stderr and in summary.json.
+Facts 1 and 2 are checked on every step from what the nodes hold. On a real
+link Fact 1 is checked on the operator's actual predictor at every *settled*
+step: no estimate in flight, no policy without its receipt past its first
+step, no desync found by a node. The operator's predictor is compared with
+the robot's copy at every settled step too: a difference there is a desync
+the nodes did not find. An episode that violates either says so on stderr
+and in summary.json.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -48,7 +58,9 @@ from evtele.nodes.robot_node import RobotNode
 from evtele.robot import EndEffectorPositionMeasurement, JointPositionMeasurement
 from evtele.sim.plant import Plant
 from evtele.sim.task import Task
+from evtele.transport.link import PHASES, Link, LinkSettings, make_link
 from evtele.triggers import ControlTrigger, EstimationTrigger
+from evtele.wire import EstimateMsg
 
 __all__ = [
     "EpisodeSetup",
@@ -59,7 +71,12 @@ __all__ = [
     "write_episode",
     "atomic_write_bytes",
     "package_versions",
+    "GUARANTEE_VIOLATED_EXIT",
 ]
+
+#: Exit code of ``evtele run`` when Fact 1 (at settled steps), Fact 2 or the
+#: agreement of the predictors was violated.
+GUARANTEE_VIOLATED_EXIT = 3
 
 StepCallback = Callable[[int, np.ndarray, Gaussian, Gaussian, bool, bool], None]
 
@@ -81,6 +98,7 @@ class EpisodeSetup:
     delta_est: float
     delta_ctrl: float
     meta: dict = field(default_factory=dict)
+    link: Link | None = None  # None: the ideal link over ``transport``
 
 
 @dataclass
@@ -94,10 +112,21 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _est_bytes(link: Link, msgs) -> int:
+    codec = link.transport.codec
+    return sum(codec.encoded_size(m) for m in msgs if isinstance(m, EstimateMsg))
+
+
 def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) -> EpisodeResult:
     """Run the episode step by step in the documented order; log and check."""
     t0 = time.perf_counter()
-    K, plant, rn, op, tr = setup.n_steps, setup.plant, setup.robot, setup.operator, setup.transport
+    K, plant, rn, op = setup.n_steps, setup.plant, setup.robot, setup.operator
+    link = (
+        setup.link
+        if setup.link is not None
+        else make_link(LinkSettings(), setup.transport, setup.ts_s)
+    )
+    ts = setup.ts_s
     nx = rn.p_hat.n
     nu = rn.nu
     ctrl_steps = np.arange(0, K, setup.replan_every, dtype=np.int64)
@@ -124,14 +153,19 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         "bytes_ctrl_msg": np.zeros(C, dtype=np.int64),
         "x_goal": np.asarray(setup.x_goal, dtype=float),
         "ts_s": np.asarray(setup.ts_s),
+        "k_valid_ctrl": np.full(C, -1, dtype=np.int64),
+        "in_flight_est": np.zeros(K, dtype=np.int8),
+        "in_flight_ctrl": np.zeros(K, dtype=np.int8),
+        "retransmit_est": np.zeros(K, dtype=np.int8),
+        "predictors_differ": np.zeros(K, dtype=np.int8),
     }
     y0 = None
-    mismatches = 0
     realized = 0.0
     divergence = rn.trigger.divergence
     c = 0
     A["x_true"][0] = plant.x
     for k in range(K):
+        t_k = k * ts
         # 1. the plant gives y_k
         y = plant.measure(k)
         if y0 is None:
@@ -139,17 +173,17 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
             A["y"] = np.empty((K, y.shape[0]))
         A["y"][k] = y
         # 2. robot: EKF update and estimation trigger (12)
-        gamma_e, d_trig = rn.sense(k, y)
-        if gamma_e:
-            tr.sync()
-        # 3. operator: reset its predictor to a received estimate (11)
-        op.receive(k)
-        # 4. decision step: replan, control trigger (16)-(17)
+        flight_before = rn.estimate_in_flight
+        sensed = rn.sense(k, y, link.collect("robot", t_k + PHASES[0] * ts))
+        link.submit("robot", sensed.outbox, t_k + PHASES[0] * ts)
+        # 3.-4. operator: estimates (11), receipts, and at a decision step (16)-(17)
+        decide = c < C and ctrl_steps[c] == k
+        t_op = t_k + PHASES[1] * ts
+        ost = op.step(k, link.collect("operator", t_op), decide=decide)
+        link.submit("operator", ost.outbox, t_op)
         ctrl_sent = False
-        if c < C and ctrl_steps[c] == k:
-            dec = op.decide(k)
-            if dec.gamma:
-                tr.sync()
+        if ost.decision is not None:
+            dec = ost.decision
             A["gamma_ctrl"][c] = dec.gamma
             A["d_ctrl_trigger"][c] = dec.d_trigger
             A["d_ctrl"][c] = dec.d_after
@@ -157,51 +191,88 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
             A["J_new"][c] = dec.J_new
             A["ilqg_iterations"][c] = dec.iterations
             A["bytes_ctrl_msg"][c] = dec.bytes_sent
+            A["k_valid_ctrl"][c] = dec.k_valid
             ctrl_sent = dec.gamma
             c += 1
-        # 5. robot: take the policy and compute u_k (19)/(20)
-        rn.receive(k)
-        u = rn.act(k)
-        u_pred = rn.input_for_predictor(k)
+        # 5. robot: take policies (15) and receipts, compute u_k (19)/(20)
+        t_act = t_k + PHASES[2] * ts
+        link.submit("robot", rn.receive(k, link.collect("robot", t_act)), t_act)
+        u = rn.applied_input(k)
         # log the beliefs after this step's decisions
-        if not op.p_check.same_as(rn.p_check):
-            mismatches += 1
+        p_check_op = ost.p_check
         A["x_hat"][k] = rn.p_hat.mean
         A["P_hat"][k] = rn.p_hat.cov
-        A["x_check"][k] = op.p_check.mean
-        A["P_check"][k] = op.p_check.cov
-        A["gamma_est"][k] = gamma_e
-        A["d_est_trigger"][k] = d_trig
-        A["d_est"][k] = divergence(rn.p_hat, op.p_check)
-        A["bytes_est_msg"][k] = rn.last_msg_bytes
+        A["x_check"][k] = p_check_op.mean
+        A["P_check"][k] = p_check_op.cov
+        A["gamma_est"][k] = sensed.gamma
+        A["retransmit_est"][k] = sensed.retransmission
+        A["d_est_trigger"][k] = sensed.d_trigger
+        A["d_est"][k] = divergence(rn.p_hat, p_check_op)
+        A["bytes_est_msg"][k] = _est_bytes(link, sensed.outbox)
+        A["in_flight_est"][k] = flight_before or rn.estimate_in_flight
+        A["in_flight_ctrl"][k] = op.policy_in_flight(k)
+        u_pred = rn.input_for_predictor(k)
+        differ = not p_check_op.same_as(rn.p_check) or not np.array_equal(ost.u_pred, u_pred)
+        A["predictors_differ"][k] = differ
         A["u"][k] = u
         if on_step is not None:
-            on_step(k, plant.x, rn.p_hat, op.p_check, bool(gamma_e), bool(ctrl_sent))
+            on_step(k, plant.x, rn.p_hat, p_check_op, bool(sensed.gamma), bool(ctrl_sent))
         realized += float(setup.stage_cost(k, plant.x, u))
-        # 6. propagate both predictors with pi~(k, x_check_k); the EKF with u_k
-        u_op = op.input_for_predictor(k)
-        if not np.array_equal(u_op, u_pred):
-            mismatches += 1
-        rn.propagate(u, u_pred)
-        op.propagate(u_op)
+        # 6. propagate the copies with pi~(k, x_check_k); the EKF with u_k
+        rn.propagate(u)
         A["x_true"][k + 1] = plant.advance(k, u)
     realized += float(setup.terminal_cost(plant.x))
+    rn.close_events(K)
+    _link_arrays(A, link, ts)
+    A["desync"] = _desync_mask(K, rn.desync_events + op.desync_events)
     wall = time.perf_counter() - t0
-    summary = _summarize(setup, A, realized, wall, mismatches)
+    summary = _summarize(setup, A, realized, wall, link)
     for v in A.values():
         _readonly(v)
     return EpisodeResult(A, summary)
 
 
-def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches: int) -> dict:
+_KIND_CODE = {"estimate": 0, "policy": 1, "receipt": 2}
+
+
+def _link_arrays(A: dict[str, np.ndarray], link: Link, ts: float) -> None:
+    """Per message: kind, sender, send and delivery step (-1: lost), bytes, bus time."""
+    L = link.log
+    A["msg_kind"] = np.array([_KIND_CODE.get(k, 3) for k in L.kind], dtype=np.int8)
+    A["msg_from_robot"] = np.array([s == "robot" for s in L.side], dtype=np.int8)
+    sent = np.asarray(L.sent_s, dtype=float)
+    dlv = np.asarray(L.delivered_s, dtype=float)
+    A["msg_sent_step"] = np.floor(sent / ts + 1e-9).astype(np.int64)
+    A["msg_delivered_step"] = np.where(
+        np.isnan(dlv), -1, np.floor(np.nan_to_num(dlv) / ts + 1e-9)
+    ).astype(np.int64)
+    A["msg_latency_s"] = dlv - sent
+    A["msg_bytes"] = np.asarray(L.nbytes, dtype=np.int64)
+    A["msg_bus_time_s"] = np.asarray(L.bus_time_s, dtype=float)
+
+
+def _desync_mask(K: int, events) -> np.ndarray:
+    mask = np.zeros(K, dtype=np.int8)
+    for ev in events:
+        mask[max(0, ev.start) : min(K, max(ev.end, ev.start + 1))] = 1
+    return mask
+
+
+def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link) -> dict:
     K = setup.n_steps
     d_est, d_ctrl = A["d_est"], A["d_ctrl"]
+    settled = (A["in_flight_est"] == 0) & (A["in_flight_ctrl"] == 0) & (A["desync"] == 0)
     fact1 = bool(np.all(d_est <= setup.delta_est))
+    fact1_settled = bool(np.all(d_est[settled] <= setup.delta_est))
     fact2 = bool(np.all(d_ctrl <= setup.delta_ctrl))
+    unsettled = ~settled
+    undetected = int(np.count_nonzero(A["predictors_differ"].astype(bool) & settled))
     n_est = int(A["gamma_est"].sum())
     n_ctrl = int(A["gamma_ctrl"].sum())
     x_goal = A["x_goal"]
     err = float(np.linalg.norm(A["x_true"][K] - x_goal))
+    rn, op = setup.robot, setup.operator
+    events = rn.desync_events + op.desync_events
     s: dict[str, Any] = {
         "R_est": n_est / K,
         "P_est": float(d_est.mean()),
@@ -210,9 +281,12 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches:
         "max_d_est": float(d_est.max()),
         "max_d_ctrl": float(d_ctrl.max()) if len(d_ctrl) else 0.0,
         "fact1_ok": fact1,
+        "fact1_settled_ok": fact1_settled,
+        "max_d_est_in_flight": float(d_est[unsettled].max()) if unsettled.any() else 0.0,
+        "settled_steps": int(settled.sum()),
         "fact2_ok": fact2,
-        "predictors_agree": mismatches == 0,
-        "predictor_mismatches": mismatches,
+        "predictors_agree": undetected == 0,
+        "predictor_mismatches": undetected,
         "final_error": err,
         "start_goal_distance": float(np.linalg.norm(A["x_true"][0] - x_goal)),
         "realized_cost": realized,
@@ -226,8 +300,18 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches:
         "delta_est": setup.delta_est,
         "delta_ctrl": setup.delta_ctrl,
         "ilqg_iterations_total": int(A["ilqg_iterations"].sum()),
+        "retransmissions": int(rn.counters.retransmissions + op.counters.retransmissions),
+        "retransmissions_est": int(rn.counters.retransmissions),
+        "retransmissions_ctrl": int(op.counters.retransmissions),
+        "late_policies": int(rn.counters.late_policies),
+        "desync_events": len(events),
+        "desync_steps": int(sum(ev.steps for ev in events)),
+        "desync_max_steps": int(max((ev.steps for ev in events), default=0)),
+        "desync_unresolved": int(sum(not ev.resolved for ev in events)),
+        "steps_in_flight_est": int(A["in_flight_est"].sum()),
     }
     s.update(setup.meta)
+    s.update(link.stats(K * setup.ts_s))
     rejected_nodes = {
         "robot": dict(setup.robot.counters.rejected),
         "operator": dict(setup.operator.counters.rejected),
@@ -239,13 +323,17 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, mismatches:
     node_rej = setup.robot.counters.n_rejected + setup.operator.counters.n_rejected
     s["rejected"] = int(tstats.get("rejected", 0)) + node_rej
     s["rejected_by_node"] = rejected_nodes
-    if not (fact1 and fact2) or mismatches:
+    if s["link"] == "timed":
+        # the bus as the link model ran it (the transport only moved what was delivered)
+        s["bus_load"] = s["link_bus_load"]
+    if not (fact1_settled and fact2) or undetected:
         msg = (
             f"evtele: FACT VIOLATION in episode seed={s.get('seed')} task={s.get('task')}: "
-            f"fact1_ok={fact1} (max d_est {s['max_d_est']:.3g} vs delta_est {setup.delta_est}), "
-            f"fact2_ok={fact2} "
+            f"fact1_ok={fact1_settled} at settled steps "
+            f"(max d_est {float(d_est[settled].max()) if settled.any() else 0.0:.3g} "
+            f"vs delta_est {setup.delta_est}), fact2_ok={fact2} "
             f"(max d_ctrl {s['max_d_ctrl']:.3g} vs delta_ctrl {setup.delta_ctrl}), "
-            f"predictor mismatches={mismatches}"
+            f"predictor mismatches at settled steps={undetected}"
         )
         print(msg, file=sys.stderr)
         s["violation"] = msg
@@ -263,8 +351,13 @@ def build_setup(
     *,
     transport: str = "memory",
     transport_options: dict | None = None,
+    link: LinkSettings | None = None,
 ) -> EpisodeSetup:
-    """Assemble plant, nodes, controller and transport for ``task``."""
+    """Assemble plant, nodes, controller, transport and link for ``task``.
+
+    ``link`` defaults to the task's ``[link]`` section; without one, the
+    memory transport is ideal and the CAN transport timed.
+    """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
     from evtele.transport import create_transport
 
@@ -310,26 +403,25 @@ def build_setup(
     )
     opts = dict(transport_options or {})
     opts.setdefault("float_format", task.float_format)
+    link_settings = link if link is not None else _default_link(task, transport)
     tr = create_transport(transport, **opts)
-    ep_robot, ep_op = tr.endpoint("robot"), tr.endpoint("operator")
-    rn = RobotNode(
-        estimator,
-        predictor_r,
-        EstimationTrigger(task.delta_est, make_divergence(task.divergence)),
-        ep_robot,
-        belief0,
+    try:
+        lk = make_link(link_settings, tr, task.ts_s)
+    except Exception:
+        tr.close()
+        raise
+    rn, op = make_nodes(
+        lk,
+        estimator=estimator,
+        predictor_robot=predictor_r,
+        predictor_operator=predictor_o,
+        controller=controller,
+        est_trigger=EstimationTrigger(task.delta_est, make_divergence(task.divergence)),
+        ctrl_trigger=ControlTrigger(task.delta_ctrl),
+        belief0=belief0,
         u_min=robot.u_min,
         u_max=robot.u_max,
-        control_law=task.control_law,  # type: ignore[arg-type]
-    )
-    op = OperatorNode(
-        predictor_o,
-        controller,
-        ControlTrigger(task.delta_ctrl),
-        ep_op,
-        belief0,
-        u_min=robot.u_min,
-        u_max=robot.u_max,
+        control_law=task.control_law,
     )
     return EpisodeSetup(
         plant=plant,
@@ -344,8 +436,14 @@ def build_setup(
         ts_s=task.ts_s,
         delta_est=task.delta_est,
         delta_ctrl=task.delta_ctrl,
+        link=lk,
         meta={
             "seed": int(seed),
+            "link_latency_s": link_settings.latency_s,
+            "link_jitter_s": link_settings.jitter_s,
+            "link_loss": link_settings.loss,
+            "link_burst_length": link_settings.burst_length,
+            "link_seed": link_settings.seed,
             "task": task.name,
             "task_source": task.source,
             "robot": task.robot,
@@ -354,6 +452,64 @@ def build_setup(
             "float_format": task.float_format,
         },
     )
+
+
+def _default_link(task: Task, transport: str) -> LinkSettings:
+    settings = getattr(task, "link", None)
+    if settings is not None:
+        return settings
+    return LinkSettings(kind="timed" if transport == "can" else "ideal")
+
+
+def make_nodes(
+    link: Link,
+    *,
+    estimator,
+    predictor_robot,
+    predictor_operator,
+    controller,
+    est_trigger: EstimationTrigger,
+    ctrl_trigger: ControlTrigger,
+    belief0: Gaussian,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+    control_law: str = "predicted",
+) -> tuple[RobotNode, OperatorNode]:
+    """The two nodes, with the wire image, lead time and timeouts of ``link``."""
+    codec = link.transport.codec
+    ts = link.ts_s
+
+    def wire_image(msg):
+        return codec.roundtrip(msg, 0)[1]
+
+    rtt_s = 0.0
+    settings = getattr(link, "settings", None)
+    if settings is not None:
+        rtt_s = 2.0 * (settings.latency_s + settings.jitter_s) + link.lead_s("robot", 80, 0.0)
+    rn = RobotNode(
+        estimator,
+        predictor_robot,
+        est_trigger,
+        belief0,
+        u_min=u_min,
+        u_max=u_max,
+        control_law=control_law,  # type: ignore[arg-type]
+        wire_image=wire_image,
+        retransmit_after=max(1, math.ceil(rtt_s / ts) + 2),
+    )
+    op = OperatorNode(
+        predictor_operator,
+        controller,
+        ctrl_trigger,
+        belief0,
+        u_min=u_min,
+        u_max=u_max,
+        wire_image=wire_image,
+        encoded_size=codec.encoded_size,
+        lead_steps=lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
+        receipt_timeout=max(1, math.ceil((rtt_s + 0.05) / ts) + 5),
+    )
+    return rn, op
 
 
 # task-file [solver] key -> ILQGSettings field
@@ -377,13 +533,14 @@ def run_episode(
     transport_options: dict | None = None,
     out_dir: str | Path | None = None,
     on_step: StepCallback | None = None,
+    link: LinkSettings | None = None,
 ) -> EpisodeResult:
     """Build and run one episode of ``task``; write it to ``out_dir`` if given."""
     opts = dict(transport_options or {})
     if transport == "can" and out_dir is not None:
         opts.setdefault("log_path", Path(out_dir) / "can.log")
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-    setup = build_setup(task, seed, transport=transport, transport_options=opts)
+    setup = build_setup(task, seed, transport=transport, transport_options=opts, link=link)
     try:
         res = run_closed_loop(setup, on_step=on_step)
         res.summary["versions"] = package_versions()

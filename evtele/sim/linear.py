@@ -18,9 +18,8 @@ from evtele.errors import DimensionError
 from evtele.estimation.belief import Gaussian
 from evtele.estimation.kf import KalmanFilter
 from evtele.estimation.noise import ConstantNoise
-from evtele.nodes.operator_node import OperatorNode
-from evtele.nodes.robot_node import RobotNode
 from evtele.sim.plant import Plant
+from evtele.transport.link import LinkSettings
 from evtele.triggers import ControlTrigger, EstimationTrigger
 
 __all__ = ["LinearModel", "double_integrator", "build_linear_setup"]
@@ -83,11 +82,17 @@ def build_linear_setup(
     delta_ctrl: float,
     seed: int,
     transport: str = "memory",
+    link: LinkSettings | None = None,
 ):
-    """An :class:`~evtele.sim.episode.EpisodeSetup` for KF + LQR on ``model``."""
+    """An :class:`~evtele.sim.episode.EpisodeSetup` for KF + LQR on ``model``.
+
+    The same robot and operator nodes as the iLQG episodes; ``link`` defaults
+    to the ideal link.
+    """
     from evtele.control import LQRController, QuadraticCost
-    from evtele.sim.episode import EpisodeSetup
+    from evtele.sim.episode import EpisodeSetup, make_nodes
     from evtele.transport import create_transport
+    from evtele.transport.link import make_link
 
     nx = model.nx
     C = np.atleast_2d(np.asarray(C, dtype=float))
@@ -102,21 +107,16 @@ def build_linear_setup(
     rng = np.random.default_rng(seed)
     plant = Plant(model.step, lambda x: C @ x, x0, ConstantNoise(Q), ConstantNoise(R), rng)
     tr = create_transport(transport)
-    rn = RobotNode(
-        kf,
-        pred_r,
-        EstimationTrigger(delta_est, KLDivergence()),
-        tr.endpoint("robot"),
-        belief0,
-        u_min=model.u_min,
-        u_max=model.u_max,
-    )
-    op = OperatorNode(
-        pred_o,
-        controller,
-        ControlTrigger(delta_ctrl),
-        tr.endpoint("operator"),
-        belief0,
+    lk = make_link(link if link is not None else LinkSettings(), tr, model.ts_s)
+    rn, op = make_nodes(
+        lk,
+        estimator=kf,
+        predictor_robot=pred_r,
+        predictor_operator=pred_o,
+        controller=controller,
+        est_trigger=EstimationTrigger(delta_est, KLDivergence()),
+        ctrl_trigger=ControlTrigger(delta_ctrl),
+        belief0=belief0,
         u_min=model.u_min,
         u_max=model.u_max,
     )
@@ -134,4 +134,5 @@ def build_linear_setup(
         delta_est=delta_est,
         delta_ctrl=delta_ctrl,
         meta={"seed": seed, "task": f"{model.name}-kf-lqr", "robot": model.name},
+        link=lk,
     )

@@ -33,6 +33,7 @@ from evtele.wire import (
     FloatFormat,
     MsgType,
     PolicyMsg,
+    ReceiptMsg,
     WireFormatError,
 )
 
@@ -45,6 +46,7 @@ __all__ = [
     "SendRecord",
     "Rejections",
     "DEFAULT_MAX_MESSAGE_BYTES",
+    "SeqWindow",
 ]
 
 Side: TypeAlias = Literal["robot", "operator"]
@@ -56,6 +58,49 @@ _SENDS: dict[str, Kind] = {"robot": "est", "operator": "ctrl"}
 _MSG_CLASS: dict[Kind, type] = {"est": EstimateMsg, "ctrl": PolicyMsg}
 _MSG_TYPE: dict[Kind, MsgType] = {"est": MsgType.ESTIMATE, "ctrl": MsgType.POLICY}
 _ACK_TYPE: dict[Kind, MsgType] = {"est": MsgType.ACK_ESTIMATE, "ctrl": MsgType.ACK_POLICY}
+# the receipt a side sends confirms what it receives
+_RECEIPT_TYPE: dict[Kind, MsgType] = {
+    "est": MsgType.RECEIPT_ESTIMATE,
+    "ctrl": MsgType.RECEIPT_POLICY,
+}
+SEQ_WINDOW = 64  # sequence numbers a receiver remembers (PROTOCOL.md, "Sequence numbers")
+
+
+class SeqWindow:
+    """Which 16-bit sequence numbers a receiver has accepted (serial-number arithmetic).
+
+    A number ahead of the newest (by 1 .. 32767, modulo 2^16) is new; one up to
+    :data:`SEQ_WINDOW` behind it is accepted once (a message overtaken on the
+    way) and a repeat of it is a ``duplicate``; anything further behind is
+    ``stale``.
+    """
+
+    def __init__(self, size: int = SEQ_WINDOW) -> None:
+        self.size = int(size)
+        self._newest: int | None = None
+        self._seen: set[int] = set()
+
+    def check(self, seq: int) -> str | None:
+        """``None`` if ``seq`` is to be accepted (and remembers it), else the reason."""
+        if self._newest is None:
+            self._newest = seq
+            self._seen = {seq}
+            return None
+        ahead = (seq - self._newest) & 0xFFFF
+        if ahead == 0:
+            return "duplicate"
+        if ahead < 0x8000:
+            self._newest = seq
+            self._seen = {s for s in self._seen if ((seq - s) & 0xFFFF) < self.size}
+            self._seen.add(seq)
+            return None
+        behind = (self._newest - seq) & 0xFFFF
+        if behind >= self.size:
+            return "stale"
+        if seq in self._seen:
+            return "duplicate"
+        self._seen.add(seq)
+        return None
 
 
 def bus_timing(**params: Any) -> CanBitTiming:
@@ -76,6 +121,7 @@ class SendRecord:
     payload_bytes: int
     frames: int  # data + flow-control frames, plus the ack frame if acks are on
     bus_time_s: float
+    what: str = ""  # "estimate", "policy" or "receipt"
 
 
 class Rejections:
@@ -150,14 +196,19 @@ class Endpoint(ABC):
         self._transport = transport
         self._send_lock = threading.Lock()
         self._inbox_lock = threading.Lock()
-        self._inbox: deque[EstimateMsg | PolicyMsg] = deque()
+        self._inbox: deque[EstimateMsg | PolicyMsg | ReceiptMsg] = deque()
         self._next_seq = 0
-        self._last_accepted_seq: int | None = None
+        self._window = SeqWindow()
         self.last_sent: SendRecord | None = None
 
     # ----------------------------------------------------------- public API
-    def send(self, msg: EstimateMsg | PolicyMsg) -> EstimateMsg | PolicyMsg:
+    def send(
+        self, msg: EstimateMsg | PolicyMsg | ReceiptMsg
+    ) -> EstimateMsg | PolicyMsg | ReceiptMsg:
         """Send ``msg``; returns the message exactly as the peer decodes it.
+
+        The robot sends estimates and receipts of policies, the operator
+        policies and receipts of estimates.
 
         The returned message is what went over the wire (e.g. rounded to
         float32, covariance symmetrised from its upper triangle); a node
@@ -165,9 +216,11 @@ class Endpoint(ABC):
         Non-blocking: use :meth:`Transport.sync` to wait for delivery.
         """
         expected = _MSG_CLASS[self.sends]
-        if not isinstance(msg, expected):
+        is_receipt = isinstance(msg, ReceiptMsg) and msg.msg_type == _RECEIPT_TYPE[self.receives]
+        if not (isinstance(msg, expected) or is_receipt):
             raise TransportError(
-                f"the {self.side} endpoint sends {expected.__name__}, not {type(msg).__name__}"
+                f"the {self.side} endpoint sends {expected.__name__} and receipts of "
+                f"{_MSG_TYPE[self.receives].name.lower()}s, not {type(msg).__name__}"
             )
         t = self._transport
         t._check_open()
@@ -182,15 +235,22 @@ class Endpoint(ABC):
             data, received = t.codec.roundtrip(msg, seq)
             self._next_seq = (seq + 1) & 0xFFFF
             cost = t.link_model.cost(len(data))
-            step = msg.step if isinstance(msg, EstimateMsg) else msg.k0
-            record = SendRecord(self.sends, seq, step, len(data), cost.frames, cost.bus_time_s)
-            t._record(record)
+            if isinstance(msg, ReceiptMsg):
+                kind, step, what = self.receives, msg.step, "receipt"
+            else:
+                kind, what = self.sends, "estimate" if self.sends == "est" else "policy"
+                step = msg.step if isinstance(msg, EstimateMsg) else msg.k0
+            record = SendRecord(kind, seq, step, len(data), cost.frames, cost.bus_time_s, what)
+            t._record(record, self.sends)
             self.last_sent = record
-            self._transmit(data)
-        assert isinstance(received, EstimateMsg | PolicyMsg)
+            if is_receipt:
+                self._transmit_receipt(data)
+            else:
+                self._transmit(data)
+        assert isinstance(received, EstimateMsg | PolicyMsg | ReceiptMsg)
         return received
 
-    def receive(self) -> list[EstimateMsg | PolicyMsg]:
+    def receive(self) -> list[EstimateMsg | PolicyMsg | ReceiptMsg]:
         """Everything that has arrived since the last call, oldest first (non-blocking)."""
         with self._inbox_lock:
             out = list(self._inbox)
@@ -201,6 +261,10 @@ class Endpoint(ABC):
     @abstractmethod
     def _transmit(self, data: bytes) -> None:
         """Put one encoded estimate/policy on the link towards the peer."""
+
+    def _transmit_receipt(self, data: bytes) -> None:
+        """Put one encoded receipt on the link (by default the way estimates/policies go)."""
+        self._transmit(data)
 
     @abstractmethod
     def _transmit_ack(self, data: bytes) -> None:
@@ -218,19 +282,21 @@ class Endpoint(ABC):
         except WireFormatError as err:
             t.rejections.add(err.reason)
             return
-        if packet.msg_type != _MSG_TYPE[self.receives]:
+        receipt = packet.msg_type == _RECEIPT_TYPE[self.sends]
+        if packet.msg_type != _MSG_TYPE[self.receives] and not receipt:
             t.rejections.add("wrong_type")
             return
-        if packet.seq == self._last_accepted_seq:
+        verdict = self._window.check(packet.seq)
+        if verdict is not None:
             # A repeat (e.g. a retransmission after a lost ack): confirm, do not deliver twice.
-            t.rejections.add("duplicate")
-            self._ack(packet.seq)
+            t.rejections.add(verdict)
+            if verdict == "duplicate":
+                self._ack(packet.seq)
             return
-        self._last_accepted_seq = packet.seq
-        assert isinstance(packet.msg, EstimateMsg | PolicyMsg)
+        assert isinstance(packet.msg, EstimateMsg | PolicyMsg | ReceiptMsg)
         with self._inbox_lock:
             self._inbox.append(packet.msg)
-        t._ledger.delivered(self.receives, packet.seq, need_ack=t.acks)
+        t._ledger.delivered(self.receives, packet.seq, need_ack=t.acks)  # keyed by sender
         self._ack(packet.seq)
 
     def _ack(self, seq: int) -> None:
@@ -311,13 +377,15 @@ class Transport(ABC):
             raise TransportError(f"unknown side {side!r}; the sides are {', '.join(SIDES)}")
         return self._endpoints[side]
 
-    def sync(self, timeout_s: float = 60.0) -> None:
+    def sync(self, timeout_s: float = 10.0) -> None:
         """Lockstep barrier: return once every message sent so far is delivered or rejected.
 
         With acks on, delivered means acknowledged too, so the accounting is
         complete when this returns. A message that the link lost or the
         receiver rejected is counted under ``"lost"`` once the link has gone
-        idle. Raises :class:`TransportError` if neither happens in ``timeout_s``.
+        idle. What is still pending after ``timeout_s`` (a bus kept busy by a
+        hostile participant, say) is counted under ``"sync_timeout"``: a run
+        is never aborted because of the bus.
         """
         deadline = time.monotonic() + timeout_s
         while True:
@@ -332,13 +400,9 @@ class Transport(ABC):
                 return
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                shown = ", ".join(
-                    f"{kind} seq {seq} ({state})" for (kind, seq), state in pending.items()
-                )
-                raise TransportError(
-                    f"sync timed out after {timeout_s} s with {len(pending)} message(s) "
-                    f"in flight: {shown}"
-                )
+                self.rejections.add("sync_timeout", len(pending))
+                self._ledger.forget(list(pending))
+                return
             self._ledger.wait(min(remaining, 0.02))
 
     def stats(self, episode_duration_s: float | None = None) -> dict[str, Any]:
@@ -366,10 +430,11 @@ class Transport(ABC):
             else bus_load(bus_time, episode_duration_s),
             "rejected": self.rejections.total,
             "rejected_by_reason": self.rejections.by_reason(),
-            "messages_est": sum(r.kind == "est" for r in records),
-            "messages_ctrl": sum(r.kind == "ctrl" for r in records),
-            "payload_bytes_est": sum(r.payload_bytes for r in records if r.kind == "est"),
-            "payload_bytes_ctrl": sum(r.payload_bytes for r in records if r.kind == "ctrl"),
+            "messages_est": sum(r.what == "estimate" for r in records),
+            "messages_ctrl": sum(r.what == "policy" for r in records),
+            "messages_receipt": sum(r.what == "receipt" for r in records),
+            "payload_bytes_est": sum(r.payload_bytes for r in records if r.what == "estimate"),
+            "payload_bytes_ctrl": sum(r.payload_bytes for r in records if r.what == "policy"),
             "frames_other": totals["other"][0],
             "bus_time_other_s": totals["other"][1],
             "bus_time_source": self.bus_time_source,
@@ -421,7 +486,8 @@ class Transport(ABC):
         if self._closed:
             raise TransportError(f"the {self.name} transport is closed")
 
-    def _record(self, record: SendRecord) -> None:
+    def _record(self, record: SendRecord, channel: Kind) -> None:
+        """Keep ``record``; ``channel`` is the sender's (its sequence numbers are its own)."""
         with self._records_lock:
             self._records.append(record)
-        self._ledger.sent(record.kind, record.seq)
+        self._ledger.sent(channel, record.seq)

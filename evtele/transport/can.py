@@ -69,6 +69,11 @@ _ISOTP_REASONS = {
 
 # (tx data id, rx flow-control id) of the stack that sends, per link
 _SENDER_ADDR = {"est": (ids.EST_DATA, ids.EST_FC), "ctrl": (ids.CTRL_DATA, ids.CTRL_FC)}
+# (tx data id, rx flow-control id) of the stack that sends receipts, per link confirmed
+_RECEIPT_ADDR = {
+    "est": (ids.EST_RCPT, ids.EST_RCPT_FC),
+    "ctrl": (ids.CTRL_RCPT, ids.CTRL_RCPT_FC),
+}
 _ACK_ID = {"est": ids.EST_ACK, "ctrl": ids.CTRL_ACK}
 
 
@@ -95,10 +100,15 @@ class CanEndpoint(Endpoint):
             rx_data, rx_fc = _SENDER_ADDR[self.receives]
             self._tx_stack = self._make_stack(txid=tx_data, rxid=tx_fc)
             self._rx_stack = self._make_stack(txid=rx_fc, rxid=rx_data)
+            # receipts: this side confirms what it receives, and gets receipts for what it sends
+            rc_data, rc_fc = _RECEIPT_ADDR[self.receives]
+            self._rcpt_tx_stack = self._make_stack(txid=rc_data, rxid=rc_fc)
+            rr_data, rr_fc = _RECEIPT_ADDR[self.sends]
+            self._rcpt_rx_stack = self._make_stack(txid=rr_fc, rxid=rr_data)
             self._ack_rx_id = _ACK_ID[self.sends]
             self._ack_tx_id = _ACK_ID[self.receives]
-            self._tx_stack.start()
-            self._rx_stack.start()
+            for stack in self._stacks:
+                stack.start()
             self._rx_thread = threading.Thread(
                 target=self._rx_loop, name=f"evtele-can-{side}-rx", daemon=True
             )
@@ -117,10 +127,21 @@ class CanEndpoint(Endpoint):
             params=self._can._isotp_params(),
         )
 
+    @property
+    def _stacks(self) -> list[isotp.NotifierBasedCanStack]:
+        names = ("_tx_stack", "_rx_stack", "_rcpt_tx_stack", "_rcpt_rx_stack")
+        return [s for s in (getattr(self, n, None) for n in names) if s is not None]
+
     # ------------------------------------------------------------ sending
     def _transmit(self, data: bytes) -> None:
+        self._send_on(self._tx_stack, data)
+
+    def _transmit_receipt(self, data: bytes) -> None:
+        self._send_on(self._rcpt_tx_stack, data)
+
+    def _send_on(self, stack: isotp.NotifierBasedCanStack, data: bytes) -> None:
         try:
-            self._tx_stack.send(data)
+            stack.send(data)
         except (RuntimeError, ValueError) as err:
             raise TransportError(
                 f"{self.side}: ISO-TP refused a {len(data)}-byte message: {err}"
@@ -143,14 +164,19 @@ class CanEndpoint(Endpoint):
     # ---------------------------------------------------------- receiving
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
-            payload = self._rx_stack.recv(block=True, timeout=_NOTIFIER_TIMEOUT_S)
-            if payload is None:
+            got = False
+            for stack, timeout in ((self._rcpt_rx_stack, 0.0), (self._rx_stack, 0.005)):
+                payload = stack.recv(block=timeout > 0, timeout=timeout or None)
+                if payload is None:
+                    continue
+                got = True
+                try:
+                    self._on_payload(bytes(payload))
+                except Exception:  # a bug must not kill the receive thread
+                    _log.exception("%s: unexpected error while decoding a payload", self.side)
+                    self._transport.rejections.add("internal_error")
+            if not got:
                 continue
-            try:
-                self._on_payload(bytes(payload))
-            except Exception:  # a bug must not kill the receive thread
-                _log.exception("%s: unexpected error while decoding a payload", self.side)
-                self._transport.rejections.add("internal_error")
 
     def _on_frame(self, msg: can.Message) -> None:
         # Runs on the notifier thread; the ISO-TP stacks have their own listeners.
@@ -168,14 +194,16 @@ class CanEndpoint(Endpoint):
     def _busy(self) -> bool:
         return (
             self._tx_stack.transmitting()
+            or self._rcpt_tx_stack.transmitting()
             or self._rx_stack.is_rx_active()
             or self._rx_stack.available()
+            or self._rcpt_rx_stack.is_rx_active()
+            or self._rcpt_rx_stack.available()
         )
 
     def _close(self) -> None:
         self._stop.set()
-        stacks = [getattr(self, name, None) for name in ("_tx_stack", "_rx_stack")]
-        _in_parallel([s.stop for s in stacks if s is not None])
+        _in_parallel([s.stop for s in self._stacks])
         thread = getattr(self, "_rx_thread", None)
         if thread is not None:
             thread.join(timeout=1.0)
@@ -411,7 +439,9 @@ class CanTransport(Transport):
         endpoints = [ep for ep in self._endpoints.values() if isinstance(ep, CanEndpoint)]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            sending = any(ep._tx_stack.transmitting() for ep in endpoints)
+            sending = any(
+                ep._tx_stack.transmitting() or ep._rcpt_tx_stack.transmitting() for ep in endpoints
+            )
             unread = any(
                 getattr(ep.bus, "queue", None) and ep.bus.queue.qsize() for ep in endpoints
             )

@@ -17,13 +17,18 @@ import can
 from evtele.errors import TransportError
 from evtele.transport import ids
 from evtele.transport.segmentation import Reassembler
-from evtele.wire import AckMsg, Codec, Message, MsgType, WireFormatError
+from evtele.wire import AckMsg, Codec, Message, MsgType, ReceiptMsg, WireFormatError
 
 __all__ = ["LogEntry", "LogReadResult", "read_can_log", "read_can_log_entries"]
 
-_DATA_IDS = {ids.EST_DATA: MsgType.ESTIMATE, ids.CTRL_DATA: MsgType.POLICY}
+_DATA_IDS = {
+    ids.EST_DATA: MsgType.ESTIMATE,
+    ids.CTRL_DATA: MsgType.POLICY,
+    ids.EST_RCPT: MsgType.RECEIPT_ESTIMATE,
+    ids.CTRL_RCPT: MsgType.RECEIPT_POLICY,
+}
 _ACK_IDS = {ids.EST_ACK: MsgType.ACK_ESTIMATE, ids.CTRL_ACK: MsgType.ACK_POLICY}
-_FC_IDS = {ids.EST_FC, ids.CTRL_FC}
+_FC_IDS = {ids.EST_FC, ids.CTRL_FC, ids.EST_RCPT_FC, ids.CTRL_RCPT_FC}
 
 
 @dataclass(frozen=True)
@@ -91,11 +96,19 @@ def read_can_log_entries(path: str | Path, *, max_size: int = 1 << 24) -> LogRea
     return result
 
 
-def read_can_log(path: str | Path, *, include_acks: bool = False) -> list[Message]:
-    """The estimates and policies in the log at ``path``, in bus order (acks too if asked).
+def read_can_log(
+    path: str | Path, *, include_acks: bool = False, include_receipts: bool = False
+) -> list[Message]:
+    """The estimates and policies in the log at ``path``, in bus order (acks and receipts
+    too if asked).
 
     Every message appears as it was on the wire; a repeated sequence number
     (a retransmission) appears as often as it was sent.
     """
     entries = read_can_log_entries(path).entries
-    return [e.msg for e in entries if include_acks or not isinstance(e.msg, AckMsg)]
+    return [
+        e.msg
+        for e in entries
+        if (include_acks or not isinstance(e.msg, AckMsg))
+        and (include_receipts or not isinstance(e.msg, ReceiptMsg))
+    ]

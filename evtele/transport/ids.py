@@ -1,4 +1,4 @@
-"""CAN arbitration identifiers of protocol version 1 (``interfaces/PROTOCOL.md``).
+"""CAN arbitration identifiers of protocol version 2 (``interfaces/PROTOCOL.md``).
 
 Lower identifiers win arbitration, so estimates (small, frequent) and all
 flow control beat the long policy transfers.
@@ -15,6 +15,10 @@ __all__ = [
     "CTRL_DATA",
     "CTRL_FC",
     "CTRL_ACK",
+    "EST_RCPT",
+    "EST_RCPT_FC",
+    "CTRL_RCPT",
+    "CTRL_RCPT_FC",
     "PROTOCOL_IDS",
     "link_of_id",
 ]
@@ -25,6 +29,10 @@ EST_ACK: Final = 0x112  # operator -> robot: ACK_ESTIMATE frames
 CTRL_DATA: Final = 0x120  # operator -> robot: ISO-TP frames of POLICY messages
 CTRL_FC: Final = 0x121  # robot -> operator: ISO-TP flow control for them
 CTRL_ACK: Final = 0x122  # robot -> operator: ACK_POLICY frames
+EST_RCPT: Final = 0x113  # operator -> robot: ISO-TP frames of RECEIPT_ESTIMATE messages
+EST_RCPT_FC: Final = 0x114  # robot -> operator: ISO-TP flow control for them
+CTRL_RCPT: Final = 0x123  # robot -> operator: ISO-TP frames of RECEIPT_POLICY messages
+CTRL_RCPT_FC: Final = 0x124  # operator -> robot: ISO-TP flow control for them
 
 _LINK: Final[dict[int, Literal["est", "ctrl"]]] = {
     EST_DATA: "est",
@@ -33,6 +41,10 @@ _LINK: Final[dict[int, Literal["est", "ctrl"]]] = {
     CTRL_DATA: "ctrl",
     CTRL_FC: "ctrl",
     CTRL_ACK: "ctrl",
+    EST_RCPT: "est",
+    EST_RCPT_FC: "est",
+    CTRL_RCPT: "ctrl",
+    CTRL_RCPT_FC: "ctrl",
 }
 PROTOCOL_IDS: Final = frozenset(_LINK)
 
