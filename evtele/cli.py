@@ -84,6 +84,11 @@ def _print_summary(s: dict, out: Path | None) -> None:
         ("P_est / max d_est", f"{s['P_est']:.4g} / {s['max_d_est']:.4g}"),
         ("P_ctrl / max d_ctrl", f"{s['P_ctrl']:.4g} / {s['max_d_ctrl']:.4g}"),
         ("Fact 1 / Fact 2", f"{_held(s['fact1_ok'])} / {_held(s['fact2_ok'])}"),
+        (
+            "Fact 1 at settled steps",
+            f"{_held(s.get('fact1_settled_ok', s['fact1_ok']))} ({s.get('settled_steps', '?')} "
+            f"settled; max d_est in flight {s.get('max_d_est_in_flight', 0.0):.4g})",
+        ),
         ("bytes est / ctrl", f"{s['bytes_est']} / {s['bytes_ctrl']}"),
         (
             "final error |x_K - x_goal|",
@@ -97,6 +102,30 @@ def _print_summary(s: dict, out: Path | None) -> None:
         rate = f"{s.get('bitrate', 0) / 1e3:g} kbit/s"
         where = "measured on the bus" if s.get("transport") == "can" else "modelled"
         rows.append((f"bus load ({bus} {rate}, {where})", f"{100 * s['bus_load']:.1f} %"))
+    if s.get("link") == "timed":
+        rows += [
+            (
+                "link (timed)",
+                f"latency {s.get('link_latency_s', 0):g} s, jitter {s.get('link_jitter_s', 0):g} s,"
+                f" frame loss {s.get('link_loss', 0):g}, burst {s.get('link_burst_length', 1):g}",
+            ),
+            (
+                "latency est / ctrl (mean, max)",
+                f"{s['latency_est_s_mean']:.4f}, {s['latency_est_s_max']:.4f} / "
+                f"{s['latency_ctrl_s_mean']:.3f}, {s['latency_ctrl_s_max']:.3f} s",
+            ),
+            (
+                "lost frames / messages",
+                f"{s['frames_lost']} / {s['messages_lost']} (retransmissions "
+                f"{s['retransmissions']}, late policies {s['late_policies']})",
+            ),
+            (
+                "desyncs found by the nodes",
+                f"{s['desync_events']} ({s['desync_steps']} steps, longest "
+                f"{s['desync_max_steps']}, unresolved {s['desync_unresolved']})",
+            ),
+            ("predictors agree at settled steps", s.get("predictors_agree")),
+        ]
     rows.append(("rejected messages", s.get("rejected", 0)))
     w = max(len(r[0]) for r in rows)
     for k, v in rows:
@@ -105,11 +134,20 @@ def _print_summary(s: dict, out: Path | None) -> None:
         print(f"  results in {out}/ (episode.npz, summary.json)")
 
 
+def with_link_flags(args, task, transport: str = "memory"):
+    """``task`` with its ``[link]`` section overridden by ``--link``, ``--loss``, ..."""
+    from evtele.transport.config import link_from_args
+
+    link = link_from_args(args, task.link, transport)
+    return task if link is None else task.with_overrides(link=link)
+
+
 def cmd_run(args) -> int:
-    from evtele.sim.episode import run_episode
+    from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT, run_episode
 
     task = _task_from_args(args)
     name, opts = _transport_from_args(args, task)
+    task = with_link_flags(args, task, name)
     out = Path(args.out) if args.out else None
     on_step = None
     viewer = None
@@ -133,7 +171,33 @@ def cmd_run(args) -> int:
         if viewer is not None:
             viewer.close()
     _print_summary(res.summary, out)
-    return 0 if (res.summary["fact1_ok"] and res.summary["fact2_ok"]) else 1
+    _link_warnings(res.summary)
+    return 0 if guarantees_held(res.summary) else GUARANTEE_VIOLATED_EXIT
+
+
+def guarantees_held(s: dict) -> bool:
+    """Fact 1 at every settled step, Fact 2 at every decision, predictors agreeing."""
+    return bool(s.get("fact1_settled_ok", s["fact1_ok"]) and s["fact2_ok"]) and bool(
+        s.get("predictors_agree", True)
+    )
+
+
+def _link_warnings(s: dict) -> None:
+    load = s.get("bus_load")
+    if load is not None and load > 1.0:
+        print(
+            f"evtele: warning: the bus load is {100 * load:.0f} %: the traffic does not fit "
+            "the bus (use a faster bus or CAN FD, or larger thresholds)",
+            file=sys.stderr,
+        )
+    period = s.get("replan_period_s")
+    longest = s.get("max_bus_time_ctrl_msg_s", 0.0)
+    if period and longest > period:
+        print(
+            f"evtele: warning: a policy needs {longest:.2f} s on the bus, longer than its "
+            f"decision period of {period:g} s",
+            file=sys.stderr,
+        )
 
 
 def cmd_demo(args) -> int:
@@ -238,7 +302,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from evtele.transport.config import add_transport_arguments
+    from evtele.transport.config import add_link_arguments, add_transport_arguments
 
     ap = argparse.ArgumentParser(prog="evtele", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -247,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--out", help="output folder for episode.npz and summary.json")
     add_transport_arguments(p)
+    add_link_arguments(p)
     p.set_defaults(float_format=None)  # None: the task file's [wire] float_format
     p.add_argument("--viz", action="store_true", help="show the episode live in meshcat")
     p.set_defaults(func=cmd_run)
@@ -280,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the task duration, s")
     p.add_argument("--seed0", type=int, default=0, help="first seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_link_arguments(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report")
@@ -289,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="shorter episodes for a quick check, s")
     p.add_argument("--seed0", type=int, default=0, help="first seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_link_arguments(p)
     p.set_defaults(func=cmd_reproduce)
     return ap
 

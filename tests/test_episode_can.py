@@ -16,6 +16,7 @@ from evtele.robot import SHIPPED_ROBOTS_DIR
 from evtele.sim.episode import run_episode
 from evtele.sim.task import NoiseWindow, load_task
 from evtele.transport.can import read_can_log
+from evtele.transport.link import LinkSettings
 from evtele.wire import EstimateMsg, PolicyMsg
 
 
@@ -46,7 +47,14 @@ CASES = [
 def test_can_episode_equals_memory_episode_and_its_log(tmp_path, make_task, fd):
     task = make_task()
     mem = run_episode(task, 7)
-    can = run_episode(task, 7, transport="can", transport_options={"fd": fd}, out_dir=tmp_path)
+    can = run_episode(
+        task,
+        7,
+        transport="can",
+        transport_options={"fd": fd},
+        out_dir=tmp_path,
+        link=LinkSettings("ideal"),  # the CAN transport's own default is the timed link
+    )
     assert set(mem.arrays) == set(can.arrays)
     for key, a in mem.arrays.items():
         np.testing.assert_array_equal(a, can.arrays[key], err_msg=key)

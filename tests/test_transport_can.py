@@ -140,7 +140,7 @@ def test_bad_input_is_rejected_and_valid_traffic_still_gets_through(link: CanTra
             "isotp_timeout",
             [(ids.EST_DATA, est_frames[0])],
         ),  # a transfer that stops after its first frame
-        ("crc", [(ids.EST_ACK, b"\x01\x81\x00\x00\x00\x00\x00\x00")]),
+        ("crc", [(ids.EST_ACK, b"\x02\x81\x00\x00\x00\x00\x00\x00")]),
         ("unexpected_ack", [(ids.EST_ACK, codec.encode(AckMsg(MsgType.ESTIMATE, 4321)))]),
         ("crc", transfer(bytes(flipped), ids.CTRL_DATA)),  # the other direction
     ]
@@ -225,18 +225,20 @@ def test_sync_counts_a_lost_message(monkeypatch: pytest.MonkeyPatch) -> None:
         assert memory.stats()["rejected_by_reason"] == {"lost": 1}
 
 
-def test_sync_times_out_while_a_payload_waits_undecoded() -> None:
+def test_sync_gives_up_on_a_payload_that_waits_undecoded() -> None:
+    """sync never aborts a run because of the bus: what it waited for in vain is counted."""
     with create_transport("can") as link:
         operator = link.endpoint("operator")
         assert isinstance(operator, CanEndpoint)
         operator._stop.set()  # its decode thread stops; the payload stays queued
         operator._rx_thread.join(timeout=2)
         link.endpoint("robot").send(_estimate(np.random.default_rng(14)))
-        with pytest.raises(
-            TransportError,
-            match=r"sync timed out after 0.5 s with 1 message\(s\) in flight: est seq 0",
-        ):
-            link.sync(timeout_s=0.5)
+        t0 = time.monotonic()
+        link.sync(timeout_s=0.5)
+        assert 0.5 <= time.monotonic() - t0 < 3.0
+        assert link.rejections.by_reason().get("sync_timeout") == 1
+        link.sync(timeout_s=0.5)  # nothing is pending any more
+        assert link.rejections.by_reason().get("sync_timeout") == 1
 
 
 def test_interface_errors_are_transport_errors() -> None:

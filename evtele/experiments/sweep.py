@@ -212,7 +212,9 @@ def sweep_main(args) -> int:
     """``evtele sweep``: exit 0 if every episode ran and held Facts 1 and 2, else 1."""
     values = parse_values(args.values, args.param)
     check_runs(args.runs, args.seed0, args.jobs)
-    task = resolve_task(args.task, args.duration)
+    from evtele.cli import with_link_flags
+
+    task = with_link_flags(args, resolve_task(args.task, args.duration))
     res = run_sweep(
         task,
         args.param,

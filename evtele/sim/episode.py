@@ -439,6 +439,7 @@ def build_setup(
         link=lk,
         meta={
             "seed": int(seed),
+            "replan_period_s": task.replan_period_s,
             "link_latency_s": link_settings.latency_s,
             "link_jitter_s": link_settings.jitter_s,
             "link_loss": link_settings.loss,

@@ -25,6 +25,7 @@ import numpy as np
 
 from evtele.errors import ConfigError, EvteleError
 from evtele.robot import SHIPPED_ROBOTS_DIR, RobotModel, load_robot
+from evtele.transport.link import LinkSettings
 
 __all__ = ["Task", "NoiseWindow", "load_task", "default_task", "find_tasks", "SCHEMA"]
 
@@ -66,6 +67,7 @@ class Task:
     u_max: tuple[float, ...] | None = None
     state_weights: tuple[float, ...] | None = None  # running (x - x_goal) weights; None: 0
     float_format: str = "float32"
+    link: LinkSettings | None = None  # the [link] section; None: ideal on memory, timed on CAN
     source: str = ""
     description: str = ""
 
@@ -134,6 +136,23 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "reg_init": (False, "float"),
     },
     "wire": {"float_format": (False, "str")},
+    "link": {
+        "model": (False, "str"),
+        "latency_s": (False, "float"),
+        "jitter_s": (False, "float"),
+        "loss": (False, "float"),
+        "burst_length": (False, "float"),
+        "seed": (False, "int"),
+    },
+}
+# [link] key -> LinkSettings field
+_LINK_KEYS = {
+    "model": "kind",
+    "latency_s": "latency_s",
+    "jitter_s": "jitter_s",
+    "loss": "loss",
+    "burst_length": "burst_length",
+    "seed": "seed",
 }
 _WINDOW_KEYS = {"start_s": "float", "end_s": "float", "scale": "float", "robot_knows": "bool"}
 
@@ -282,6 +301,16 @@ def _validate_numbers(t: Task, src: str) -> None:
             raise _err(src, "noise.windows", f"window {w} needs end_s >= start_s and scale >= 0")
 
 
+def _link_settings(src: str, v: dict[str, Any]) -> LinkSettings | None:
+    given = {field: v[f"link.{key}"] for key, field in _LINK_KEYS.items() if f"link.{key}" in v}
+    if not given:
+        return None
+    try:
+        return LinkSettings(**given)
+    except ConfigError as err:
+        raise _err(src, "link", str(err)) from err
+
+
 def _resolve_robot(model: str, base: Path | None) -> str:
     if model.endswith(".urdf") and base is not None and not Path(model).is_absolute():
         return str((base / model).resolve())
@@ -341,6 +370,7 @@ def load_task(path: str | Path) -> Task:
         control_law=v.get("control.law", "predicted"),
         solver={k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("solver.")},
         float_format=v.get("wire.float_format", "float32"),
+        link=_link_settings(src, v),
         source=src,
     )
     _validate_numbers(t, src)

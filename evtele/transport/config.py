@@ -19,7 +19,13 @@ from typing import Any, Literal
 
 from evtele.errors import ConfigError
 
-__all__ = ["TransportOptions", "add_transport_arguments", "parse_bitrate"]
+__all__ = [
+    "TransportOptions",
+    "add_transport_arguments",
+    "add_link_arguments",
+    "link_from_args",
+    "parse_bitrate",
+]
 
 _SUFFIX = {"k": 1_000, "m": 1_000_000}
 
@@ -132,3 +138,64 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
         default="float32",
         help="numbers on the wire",
     )
+
+
+_LINK_FLAGS = {
+    "link": "kind",
+    "latency": "latency_s",
+    "jitter": "jitter_s",
+    "loss": "loss",
+    "burst_length": "burst_length",
+    "link_seed": "seed",
+}
+
+
+def add_link_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--link``, ``--latency``, ``--jitter``, ``--loss``, ``--burst-length`` and
+    ``--link-seed`` (each overrides the task's ``[link]`` key of the same meaning)."""
+    group = parser.add_argument_group("link (when messages arrive; task section [link])")
+    group.add_argument(
+        "--link",
+        choices=("ideal", "timed"),
+        default=None,
+        help="ideal: lockstep, as the paper; timed: bus time, latency, jitter, loss "
+        "(default: the task's [link] model, else ideal on memory and timed on CAN)",
+    )
+    group.add_argument("--latency", type=float, default=None, help="fixed latency, s (timed)")
+    group.add_argument("--jitter", type=float, default=None, help="uniform jitter 0..S, s")
+    group.add_argument("--loss", type=float, default=None, help="frame loss probability in [0, 1)")
+    group.add_argument(
+        "--burst-length",
+        type=float,
+        default=None,
+        help="mean burst length in frames (Gilbert-Elliott); 1 = independent loss",
+    )
+    group.add_argument("--link-seed", type=int, default=None, help="seed of the link's draws")
+
+
+def link_from_args(args: argparse.Namespace, base: Any, transport: str) -> Any:
+    """The :class:`~evtele.transport.link.LinkSettings` of the flags over ``base`` (the task's,
+    or ``None``); ``None`` if neither names anything. Bad values name their flag."""
+    from dataclasses import replace
+
+    from evtele.transport.link import LinkSettings
+
+    given = {
+        field: getattr(args, flag)
+        for flag, field in _LINK_FLAGS.items()
+        if getattr(args, flag, None) is not None
+    }
+    if not given:
+        return base
+    if base is None:
+        timed = transport == "can" or any(k != "kind" and k != "seed" for k in given)
+        base = LinkSettings(kind="timed" if timed else "ideal")
+    try:
+        return replace(base, **given)
+    except ConfigError as err:
+        flags = ", ".join(
+            "--" + f.replace("_", "-")
+            for f in _LINK_FLAGS
+            if f in vars(args) and getattr(args, f) is not None
+        )
+        raise ConfigError(f"{flags}: {err}") from None
