@@ -70,12 +70,14 @@ ACK_SIZE = 8
 MAX_U32 = 0xFFFF_FFFF
 _MAX_DIM = 255
 _FLAG_FLOAT64 = 0x01
+_FLAG_SEGMENT = 0x02  # POLICY: a u32 origin follows the horizon (section 5)
+_SEGMENT_HEADER_SIZE = _POLICY_HEADER_SIZE + 4
 
 # version u8, type u8, seq u16, flags u8, nx u8, nu u8, reserved u8, step u32
 _HEADER = struct.Struct("<BBHBBBBI")
 _U32 = struct.Struct("<I")
 _ACK_HEAD = struct.Struct("<BBH")
-# version u8, type u8, seq u16, status u8, reserved u8 x3, step u32, at u32, digest u32
+# version u8, type u8, seq u16, status u8, reserved u8 x3, step u32, at u32, ref u32
 _RECEIPT = struct.Struct("<BBHB3xIII")
 RECEIPT_SIZE = _RECEIPT.size + CRC_SIZE  # 24
 
@@ -208,8 +210,12 @@ class PolicyMsg:
     k0: int
     F: np.ndarray
     r: np.ndarray
+    origin: int | None = None  # a segment: the decision step of the policy it belongs to
 
     def __post_init__(self) -> None:
+        if self.origin is not None:
+            _check_uint(self.origin, "origin", MAX_U32)
+            object.__setattr__(self, "origin", int(self.origin))
         F = _frozen_array(self.F, "F")
         r = _frozen_array(self.r, "r")
         if F.ndim != 3:
@@ -229,6 +235,11 @@ class PolicyMsg:
         return int(self.F.shape[0])
 
     @property
+    def origin_step(self) -> int:
+        """The decision step of the policy: ``origin``, or ``k0`` for a whole policy."""
+        return self.k0 if self.origin is None else int(self.origin)
+
+    @property
     def nu(self) -> int:
         return int(self.F.shape[1])
 
@@ -241,6 +252,7 @@ class PolicyMsg:
             return NotImplemented
         return (
             self.k0 == other.k0
+            and self.origin == other.origin
             and _arrays_equal(self.F, other.F)
             and _arrays_equal(self.r, other.r)
         )
@@ -279,16 +291,17 @@ class ReceiptMsg:
     ``step`` identifies what is confirmed: the estimate's step, or the
     policy's first step k0. ``at`` is when it took effect: the operator's
     step when it adopted the estimate, or the robot's switch step of the
-    policy. ``digest`` is :func:`belief_digest` of the sender's predictor at
-    step ``at`` (the operator's predictor, or the robot's copy of it), which
-    lets the peer detect that the two predictors disagree.
+    policy. ``ref`` is, for an estimate, :func:`belief_digest` of the
+    operator's predictor at step ``at``, which lets the robot detect that the
+    two predictors disagree; for a policy, the policy's origin (the decision
+    step it was computed at), which with ``step`` names the segment.
     """
 
     acked: MsgType
     step: int
     at: int
     status: ReceiptStatus = ReceiptStatus.ADOPTED
-    digest: int = 0
+    ref: int = 0
 
     def __post_init__(self) -> None:
         if self.acked not in (MsgType.ESTIMATE, MsgType.POLICY):
@@ -304,7 +317,7 @@ class ReceiptMsg:
             ) from None
         _check_uint(self.step, "step", MAX_U32)
         _check_uint(self.at, "at", MAX_U32)
-        _check_uint(self.digest, "digest", MAX_U32)
+        _check_uint(self.ref, "ref", MAX_U32)
 
     @property
     def msg_type(self) -> MsgType:
@@ -340,9 +353,12 @@ def estimate_size(nx: int, float_format: FloatFormat = "float32") -> int:
     return HEADER_SIZE + _WIDTH[float_format] * (nx + nx * (nx + 1) // 2) + CRC_SIZE
 
 
-def policy_size(nx: int, nu: int, horizon: int, float_format: FloatFormat = "float32") -> int:
-    """Encoded bytes of a policy: 16 + w M nu (nx + 1) + 4, w = 4 or 8."""
-    return _POLICY_HEADER_SIZE + _WIDTH[float_format] * horizon * nu * (nx + 1) + CRC_SIZE
+def policy_size(
+    nx: int, nu: int, horizon: int, float_format: FloatFormat = "float32", segment: bool = False
+) -> int:
+    """Encoded bytes of a policy: 16 (20 for a segment) + w M nu (nx + 1) + 4, w = 4 or 8."""
+    head = _SEGMENT_HEADER_SIZE if segment else _POLICY_HEADER_SIZE
+    return head + _WIDTH[float_format] * horizon * nu * (nx + 1) + CRC_SIZE
 
 
 @dataclass(frozen=True)
@@ -381,7 +397,7 @@ class Codec:
         if isinstance(msg, ReceiptMsg):
             seq = _check_uint(seq, "seq", 0xFFFF)
             head = _RECEIPT.pack(
-                PROTOCOL_VERSION, msg.msg_type, seq, msg.status, msg.step, msg.at, msg.digest
+                PROTOCOL_VERSION, msg.msg_type, seq, msg.status, msg.step, msg.at, msg.ref
             )
             return head + _U32.pack(crc32(head))
         seq = _check_uint(seq, "seq", 0xFFFF)
@@ -395,8 +411,12 @@ class Codec:
             k0 = _check_uint(msg.k0, "k0", MAX_U32)
             M, nu, nx = msg.F.shape
             _check_uint(M, "horizon", MAX_U32)
+            if msg.origin is not None:
+                flags |= _FLAG_SEGMENT
             head = _HEADER.pack(PROTOCOL_VERSION, MsgType.POLICY, seq, flags, nx, nu, 0, k0)
             head += _U32.pack(M)
+            if msg.origin is not None:
+                head += _U32.pack(msg.origin)
             # per step: F_k row-major [nu, nx], then r_k [nu]
             body = np.concatenate([msg.F.reshape(M, nu * nx), msg.r], axis=1)
         else:
@@ -420,7 +440,9 @@ class Codec:
         if isinstance(msg, EstimateMsg):
             return estimate_size(msg.nx, self.float_format)
         if isinstance(msg, PolicyMsg):
-            return policy_size(msg.nx, msg.nu, msg.horizon, self.float_format)
+            return policy_size(
+                msg.nx, msg.nu, msg.horizon, self.float_format, msg.origin is not None
+            )
         raise WireFormatError(f"cannot encode {type(msg).__name__}", reason="type")
 
     def roundtrip(self, msg: Message, seq: int | None = None) -> tuple[bytes, Message]:
@@ -469,11 +491,11 @@ class Codec:
                 raise WireFormatError(f"a receipt is {RECEIPT_SIZE} bytes, got {n}", reason=reason)
             if any(data[5:8]):
                 raise WireFormatError("reserved receipt bytes are not zero", reason="reserved")
-            _, _, seq, status, step, at, digest = _RECEIPT.unpack_from(data)
+            _, _, seq, status, step, at, ref = _RECEIPT.unpack_from(data)
             acked = MsgType.ESTIMATE if msg_type == MsgType.RECEIPT_ESTIMATE else MsgType.POLICY
             if status not in ReceiptStatus._value2member_map_:
                 raise WireFormatError(f"unknown receipt status {status}", reason="type")
-            receipt = ReceiptMsg(acked, step, at, ReceiptStatus(status), digest)
+            receipt = ReceiptMsg(acked, step, at, ReceiptStatus(status), ref)
             return Packet(receipt, msg_type, seq, None, n)
         return self._unpack_numeric(data, msg_type)
 
@@ -485,7 +507,11 @@ class Codec:
                 f"{n} bytes is shorter than a {msg_type.name} header", reason="truncated"
             )
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
-        if flags & ~_FLAG_FLOAT64 or reserved:
+        allowed = _FLAG_FLOAT64 | (_FLAG_SEGMENT if msg_type == MsgType.POLICY else 0)
+        segment = bool(flags & _FLAG_SEGMENT) and msg_type == MsgType.POLICY
+        if segment and n < _SEGMENT_HEADER_SIZE + CRC_SIZE:
+            raise WireFormatError(f"{n} bytes is shorter than a segment header", reason="truncated")
+        if flags & ~allowed or reserved:
             raise WireFormatError(
                 f"reserved bits set (flags {flags:#04x}, byte 7 {reserved:#04x})", reason="reserved"
             )
@@ -502,13 +528,17 @@ class Codec:
                 raise WireFormatError(
                     f"a policy needs nu >= 1 and M >= 1, got nu={nu}, M={M}", reason="dims"
                 )
-            expected = policy_size(nx, nu, M, fmt)
+            expected = policy_size(nx, nu, M, fmt, segment)
         if n != expected:
             reason = "oversized" if n > expected else "truncated"
             raise WireFormatError(
                 f"{msg_type.name} of these dimensions is {expected} bytes, got {n}", reason=reason
             )
         offset = HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE
+        origin = None
+        if segment:
+            (origin,) = _U32.unpack_from(data, _POLICY_HEADER_SIZE)
+            offset = _SEGMENT_HEADER_SIZE
         count = (n - offset - CRC_SIZE) // _WIDTH[fmt]
         values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset).astype(
             np.float64
@@ -528,5 +558,5 @@ class Codec:
         else:
             per_step = values.reshape(M, nu * (nx + 1))
             F = per_step[:, : nu * nx].reshape(M, nu, nx)
-            msg = PolicyMsg(step, F, per_step[:, nu * nx :])
+            msg = PolicyMsg(step, F, per_step[:, nu * nx :], origin)
         return Packet(msg, msg_type, seq, fmt, n)

@@ -55,10 +55,10 @@ def _expected(entry: dict[str, Any]) -> EstimateMsg | PolicyMsg | AckMsg | Recei
     if entry["msg_type"] == "ESTIMATE":
         return EstimateMsg(f["step"], f["mean"], f["cov"])
     if entry["msg_type"] == "POLICY":
-        return PolicyMsg(f["k0"], f["F"], f["r"])
+        return PolicyMsg(f["k0"], f["F"], f["r"], f.get("origin"))
     if entry["msg_type"].startswith("RECEIPT"):
         status = ReceiptStatus[f["status"]]
-        return ReceiptMsg(MsgType[f["acked_type"]], f["step"], f["at"], status, f["digest"])
+        return ReceiptMsg(MsgType[f["acked_type"]], f["step"], f["at"], status, f["ref"])
     return AckMsg(MsgType[f["acked_type"]], f["acked_seq"])
 
 

@@ -97,6 +97,7 @@ def _vectors() -> list[tuple[str, Message, int, str]]:
     long_F = ((k * 8 + i * 4 + j) % 97 - 48) / 8.0
     long_r = (np.arange(206).reshape(103, 2) % 13 - 6) / 4.0
     pol103 = PolicyMsg(1900, long_F, long_r)
+    segment = PolicyMsg(250, k[:2] - i[:2] + 0.5 * j[:2], long_r[:2], origin=200)
     return [
         ("estimate_nx2_f32", est2, 0, "float32"),
         ("estimate_nx4_f32", est4, 1, "float32"),
@@ -104,6 +105,7 @@ def _vectors() -> list[tuple[str, Message, int, str]]:
         ("policy_nx4_nu2_m3_f32", pol3, 0, "float32"),
         ("policy_nx4_nu2_m3_f64", pol3_64, 513, "float64"),
         ("policy_nx4_nu2_m103_f32", pol103, 2, "float32"),
+        ("policy_segment_nx4_nu2_m2_f32", segment, 3, "float32"),
         ("ack_estimate_seq1", AckMsg(MsgType.ESTIMATE, 1), 1, "float32"),
         ("ack_policy_seq65535", AckMsg(MsgType.POLICY, 65535), 65535, "float32"),
         (
@@ -161,6 +163,7 @@ def _fields(msg: Message) -> dict[str, object]:
             "nu": msg.nu,
             "F": msg.F.tolist(),
             "r": msg.r.tolist(),
+            "origin": msg.origin,
         }
     if isinstance(msg, ReceiptMsg):
         return {
@@ -168,7 +171,7 @@ def _fields(msg: Message) -> dict[str, object]:
             "step": msg.step,
             "at": msg.at,
             "status": msg.status.name,
-            "digest": msg.digest,
+            "ref": msg.ref,
         }
     return {"acked_type": msg.acked.name, "acked_seq": msg.seq}
 

@@ -63,10 +63,14 @@ def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaus
     return Gaussian(mean, cov, int(msg.step))
 
 
-def policy_msg(policy) -> PolicyMsg:
-    """Any policy with per-step ``F [M, nu, nx]`` and ``r [M, nu]`` (eq. 10)."""
+def policy_msg(policy, origin: int | None = None) -> PolicyMsg:
+    """Any policy with per-step ``F [M, nu, nx]`` and ``r [M, nu]`` (eq. 10).
+
+    With ``origin`` (the decision step of the policy it belongs to) the
+    message is a segment (PROTOCOL.md, section 5).
+    """
     F, r = affine_arrays(policy)
-    return PolicyMsg(k0=int(policy.k0), F=F, r=r)
+    return PolicyMsg(k0=int(policy.k0), F=F, r=r, origin=origin)
 
 
 def affine_arrays(policy) -> tuple[np.ndarray, np.ndarray]:

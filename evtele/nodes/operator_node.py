@@ -15,23 +15,25 @@
    always transmits (the robot has no policy yet);
 6. propagate the predictor with ``u = pi~(k, x_check_k)``.
 
-A policy takes effect ``lead_steps(bytes)`` steps after the decision (0 on an
-ideal link), when the link should have delivered it; it is sent from that
-step on only, and ``J`` of both candidates is evaluated on what the robot
-will actually run from ``k``: the old policy until the switch, the new one
+A policy takes effect ``lead_steps(k, bytes)`` steps after the decision (0 on
+an ideal link), when the link should have delivered it; it is sent from that
+step on only, as one message or (``segment_steps`` > 0) as segments of that
+many steps, the earliest first, each early enough to arrive before it is
+needed. ``J`` of both candidates is evaluated on what the robot will
+actually run from ``k``: the old policy until the switch, the new one
 after. On sending, the operator adopts the policy as it will be decoded, so
 J of the executed policy is computed from exactly what the robot runs.
 
-A policy without a receipt ``receipt_timeout`` steps after it should have
-taken effect is sent again; a receipt that says the policy took effect late,
-or was refused, makes the operator correct its timeline and rebuild the
-predictor: a desync, found by the node itself, counted with its length.
+A segment without a receipt ``receipt_timeout`` steps after it should have
+arrived is sent again; a receipt that says it took effect late makes the
+operator correct its timeline and rebuild the predictor: a desync, found by
+the node itself, counted with its length.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,7 +42,7 @@ from evtele.estimation.base import Estimator
 from evtele.estimation.belief import Gaussian
 from evtele.nodes.base import DesyncEvent, NodeCounters, identity_wire
 from evtele.nodes.convert import belief_from_msg_checked, policy_from_wire, policy_msg
-from evtele.nodes.timeline import PolicyTimeline, SwitchedPolicy, repropagate
+from evtele.nodes.timeline import PolicyTimeline, TimelinePolicy, repropagate
 from evtele.triggers import ControlTrigger
 from evtele.wire import (
     EstimateMsg,
@@ -82,17 +84,12 @@ class OperatorStep:
 
 
 @dataclass
-class _SentPolicy:
+class _SentSegment:
     msg: PolicyMsg
+    origin: int
     k0: int
-    sent_at: int
     resend_at: int
     resends: int = 0
-
-
-@dataclass
-class _Pending:
-    policies: dict[int, _SentPolicy] = field(default_factory=dict)
 
 
 class OperatorNode:
@@ -116,6 +113,8 @@ class OperatorNode:
         encoded_size: Callable[[Message], int] | None = None,
         lead_steps: Callable[[int, int], int] | None = None,
         receipt_timeout: int = 50,
+        segment_steps: int = 0,
+        k_end: int | None = None,
     ) -> None:
         self.predictor = predictor
         self.controller = controller
@@ -124,6 +123,8 @@ class OperatorNode:
         self.encoded_size = encoded_size
         self.lead_steps = lead_steps
         self.receipt_timeout = max(1, int(receipt_timeout))
+        self.segment_steps = max(0, int(segment_steps))
+        self.k_end = k_end if k_end is not None else getattr(controller, "k_end", None)
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.nu = self.u_min.shape[0]
@@ -133,7 +134,10 @@ class OperatorNode:
         self.timeline = PolicyTimeline(self.nu)  # when each policy took effect, as known
         self.counters = NodeCounters()
         self.desync_events: list[DesyncEvent] = []
-        self._pending = _Pending()
+        self._pending: dict[tuple[int, int], _SentSegment] = {}
+        self._pending_min: int | None = None  # smallest k0 among them (None: recompute)
+        self._history: dict[int, Gaussian] = {}  # p_check at each step since the estimate
+        self.max_resends_per_step = 8
 
     # ------------------------------------------------------------ state
     @property
@@ -143,8 +147,10 @@ class OperatorNode:
         return None if last is None else last.policy
 
     def policy_in_flight(self, k: int) -> bool:
-        """A policy that should be in force at ``k`` has no receipt yet."""
-        return any(p.k0 <= k for p in self._pending.policies.values())
+        """A policy segment that should be in force at ``k`` has no receipt yet."""
+        if self._pending_min is None:
+            self._pending_min = min((p.k0 for p in self._pending.values()), default=1 << 62)
+        return self._pending_min <= k
 
     # ------------------------------------------------------------- step
     def step(self, k: int, inbox: Sequence[Message] = (), *, decide: bool = False) -> OperatorStep:
@@ -154,6 +160,7 @@ class OperatorNode:
         decision = self.decide(k, out) if decide else None
         self._resend_due(k, out)
         p_check = self.p_check
+        self._history[k] = p_check
         u_pred = self.input_for_predictor(k)
         self.propagate(u_pred)
         return OperatorStep(tuple(out), decision, p_check, u_pred, adopted)
@@ -181,71 +188,89 @@ class OperatorNode:
             return 0
         self._base = best
         self._adopted_step = best.k
-        self.p_check = repropagate(self.predictor, best, k, self.timeline)
+        self._history = {}
+        self.p_check = repropagate(self.predictor, best, k, self.timeline, visit=self._remember)
         self.counters.received += 1
         digest = belief_digest(self.p_check.mean, self.p_check.cov)
         out.append(ReceiptMsg(MsgType.ESTIMATE, best.k, k, ReceiptStatus.ADOPTED, digest))
         return 1
 
+    def _remember(self, b: Gaussian) -> None:
+        self._history[b.k] = b
+
+    def _rebuild_from(self, k_changed: int, k: int) -> None:
+        """Rebuild the predictor at ``k`` after the timeline changed from ``k_changed`` on."""
+        start = max(self._base.k, k_changed)
+        b = self._history.get(start, self._base if start == self._base.k else None)
+        if b is None:
+            b, start = self._base, self._base.k
+        self._history = {j: v for j, v in self._history.items() if j < start}
+        self.p_check = repropagate(self.predictor, b, k, self.timeline, visit=self._remember)
+
     def _on_policy_receipt(self, k: int, msg: ReceiptMsg) -> None:
-        sent = self._pending.policies.pop(int(msg.step), None)
+        sent = self._pending.pop((int(msg.ref), int(msg.step)), None)
         if sent is None:
             self.counters.reject("unexpected_receipt")
             return
+        self._pending_min = None
         self.counters.receipts += 1
         if msg.status == ReceiptStatus.ADOPTED and msg.at == sent.k0:
             return
         k_sw = None if msg.status == ReceiptStatus.REFUSED else int(msg.at)
-        changed = self.timeline.correct(sent.k0, k_sw)
+        changed = self.timeline.correct(sent.origin, sent.k0, k_sw)
         if changed is None:
             return
-        # The operator's predictor assumed the policy from k0 on: a desync it found itself.
+        # The operator's predictor assumed the segment from k0 on: a desync it found itself.
         self.counters.desyncs_detected += 1
         self.desync_events.append(DesyncEvent("operator", sent.k0, k))
-        self.p_check = repropagate(self.predictor, self._base, k, self.timeline)
+        self._rebuild_from(changed, k)
 
     # ---------------------------------------------------------- step 4
     def decide(self, k: int, out: list[Message]) -> ControlDecision:
         """Replan from ``x_check_k`` and run the control trigger (16)."""
         x = np.array(self.p_check.mean)
         new = self.controller.design(k, x)
-        lead = 0
-        if self.lead_steps is not None and self.encoded_size is not None:
-            # the lead for the whole policy, then for the part from there on (shorter)
-            lead = max(0, int(self.lead_steps(k, self.encoded_size(policy_msg(new)))))
-            if 0 < lead < new.horizon:
-                tail = policy_msg(_tail(new, k + lead))
-                lead = max(0, int(self.lead_steps(k, self.encoded_size(tail))))
-        last = self.timeline.last
-        k_valid = k + lead
-        if last is not None and k_valid <= last.k_sw:
-            k_valid = last.k_sw + 1  # switches stay in order
-        old = self._executed_from(k)
+        k_valid, parts = self._plan(k, new)
+        k_end = self.k_end if self.k_end is not None else new.k0 + new.horizon
+        old = None if len(self.timeline) == 0 else self._executed(self.timeline, k, k_end, new)
         J_old = None if old is None else float(self.controller.cost_of(old, k, x))
-        candidate = new if k_valid == k else SwitchedPolicy(old, new, k_valid, k)
+        if k_valid == k and len(parts) == 1:
+            candidate = new  # the solver's own cost (the ideal link: the paper's case)
+        else:
+            trial = self.timeline.copy()
+            for part in parts:
+                trial.add(k, part.k0, part.k0, part)
+            candidate = self._executed(trial, k, k_end, new)
         J_new = float(self.controller.cost_of(candidate, k, x))
         gamma, d = self.trigger.decide(J_new, J_old)
-        end = new.k0 + new.horizon
-        if gamma and k_valid >= end:
+        if gamma and not parts:
             gamma = False  # it could only take effect after the horizon
         nbytes = 0
         if gamma:
-            to_send = new if k_valid == k else _tail(new, k_valid)
-            msg = self.wire_image(policy_msg(to_send))
-            assert isinstance(msg, PolicyMsg)
-            nbytes = self.encoded_size(msg) if self.encoded_size is not None else 0
-            decoded = policy_from_wire(msg, self.u_min, self.u_max)
-            self.timeline.add(k_valid, k_valid, decoded)
-            self._pending.policies[k_valid] = _SentPolicy(
-                msg, k_valid, k, k_valid + self.receipt_timeout
-            )
-            executed = self._executed_from(k)
-            assert executed is not None
+            segmented = self.segment_steps > 0
+            due = k
+            total = 0
+            for part in parts:
+                msg = self.wire_image(policy_msg(part, origin=k if segmented else None))
+                assert isinstance(msg, PolicyMsg)
+                size = self.encoded_size(msg) if self.encoded_size is not None else 0
+                nbytes += size
+                total += size
+                if self.lead_steps is not None:
+                    due = k + self.lead_steps(k, total)
+                decoded = policy_from_wire(msg, self.u_min, self.u_max)
+                origin = msg.origin_step
+                self.timeline.add(origin, msg.k0, msg.k0, decoded)
+                self._pending[(origin, msg.k0)] = _SentSegment(
+                    msg, origin, msg.k0, max(due, msg.k0) + self.receipt_timeout
+                )
+                self._pending_min = None
+                out.append(msg)
+            executed = self._executed(self.timeline, k, k_end, new)
             # The operator adopts what it sent, so pi_k is the decoded policy.
             J_exec = float(self.controller.cost_of(executed, k, x))
             J_new = J_exec
             self.counters.sent += 1
-            out.append(msg)
             d_after = 0.0
         else:
             J_exec = float(J_old) if J_old is not None else float("nan")
@@ -255,23 +280,59 @@ class OperatorNode:
         kv = k_valid if gamma else -1
         return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv)
 
-    def _executed_from(self, k: int) -> Policy | None:
-        """What the robot will run from step ``k`` on, as far as the operator knows."""
-        now = self.timeline.policy_at(k)
-        result: Policy | None = now
-        for sw in self.timeline.switches:
-            if sw.k_sw > k:
-                result = SwitchedPolicy(result, sw.policy, sw.k_sw, k)
-        return result
+    def _plan(self, k: int, new: Policy) -> tuple[int, list[AffinePolicy]]:
+        """The first step the new policy can take effect at, and its parts to send."""
+        end = new.k0 + new.horizon
+        lead = 0
+        if self.lead_steps is not None and self.encoded_size is not None:
+            # the lead for the whole policy, then for the part from there on (shorter)
+            lead = max(0, int(self.lead_steps(k, self.encoded_size(policy_msg(new)))))
+            if 0 < lead < new.horizon:
+                tail = policy_msg(_tail(new, k + lead))
+                lead = max(0, int(self.lead_steps(k, self.encoded_size(tail))))
+            if self.segment_steps:
+                # segments go earliest first: the first must be there by k_valid, segment i
+                # by k_valid + i S; the stream's lead is the worst of these
+                size = self.encoded_size(policy_msg(_tail(new, k, self.segment_steps), origin=k))
+                lead = 0
+                n_parts = -(-max(1, new.horizon) // self.segment_steps)
+                for i in range(n_parts):
+                    need = self.lead_steps(k, size * (i + 1)) - i * self.segment_steps
+                    lead = max(lead, need)
+        k_valid = k + lead
+        if k_valid >= end:
+            return k_valid, []
+        if k_valid == k and not self.segment_steps:
+            return k_valid, [new]  # type: ignore[list-item]
+        tail = _tail(new, k_valid) if k_valid > k else new
+        if not self.segment_steps:
+            return k_valid, [tail]  # type: ignore[list-item]
+        S = self.segment_steps
+        return k_valid, [_tail(tail, a, S) for a in range(k_valid, end, S)]
+
+    def _executed(
+        self, timeline: PolicyTimeline, k: int, k_end: int, like: Policy
+    ) -> Policy | None:
+        """What ``timeline`` runs from step ``k`` on, as one policy."""
+        if len(timeline) == 0:
+            return None
+        if timeline.single_from(k):
+            seg = timeline.segment_at(k)
+            if seg is not None:
+                return seg.policy
+        return TimelinePolicy(timeline, k, k_end, like.u_min, like.u_max)
 
     def _resend_due(self, k: int, out: list[Message]) -> None:
-        for sent in self._pending.policies.values():
-            if k >= sent.resend_at:
-                sent.resends += 1
-                sent.resend_at = k + self.receipt_timeout
-                self.counters.retransmissions += 1
-                self.counters.sent += 1
-                out.append(sent.msg)
+        """Send again, earliest first and a few per step, what has no receipt in time."""
+        due = [p for p in self._pending.values() if k >= p.resend_at]
+        if not due:
+            return
+        due.sort(key=lambda p: p.k0)
+        for sent in due[: self.max_resends_per_step]:
+            sent.resends += 1
+            sent.resend_at = k + self.receipt_timeout * min(8, 1 + sent.resends)
+            self.counters.retransmissions += 1
+            out.append(sent.msg)
 
     # ---------------------------------------------------------- step 6
     def input_for_predictor(self, k: int) -> np.ndarray:
@@ -281,9 +342,10 @@ class OperatorNode:
         self.p_check = self.predictor.predict(self.p_check, u_pred)
 
 
-def _tail(policy: Policy, k_from: int) -> AffinePolicy:
-    """The steps ``k_from ..`` of an affine ``policy`` as a policy of its own."""
+def _tail(policy: Policy, k_from: int, steps: int | None = None) -> AffinePolicy:
+    """Steps ``k_from ..`` (``steps`` of them, or to the end) of an affine ``policy``."""
     F = np.asarray(policy.F)  # type: ignore[attr-defined]
     r = np.asarray(policy.r)  # type: ignore[attr-defined]
     i = min(k_from - policy.k0, F.shape[0] - 1)  # past the horizon the last row holds
-    return AffinePolicy(k_from, F[i:], r[i:], policy.u_min, policy.u_max)
+    j = F.shape[0] if steps is None else min(F.shape[0], i + steps)
+    return AffinePolicy(k_from, F[i:j], r[i:j], policy.u_min, policy.u_max)

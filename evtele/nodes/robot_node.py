@@ -27,11 +27,13 @@ Protocol v2 (``interfaces/PROTOCOL.md``), for a link with delay and loss:
 - While an estimate is unconfirmed and ``p_pending`` still describes
   ``p_hat`` within ``delta_est``, the trigger waits ``retransmit_after``
   steps for the receipt before it sends again.
-- A policy takes effect at its first step ``k0``; one that arrives after
-  ``k0`` takes effect at once (``LATE``), one older than the policy in use is
-  refused (``REFUSED``); every policy is answered with a receipt that says
-  which, so the operator can correct its record. Before the first policy
-  takes effect the robot applies zero torque, and the predictors know it.
+- A policy travels as one message or as segments of a few steps each; a
+  segment takes effect at its first step ``k0``, or at once if it arrives
+  later (``LATE``); which segment is in force when is the rule of
+  :class:`~evtele.nodes.timeline.PolicyTimeline`. Every segment is answered
+  with a receipt that says when it took effect, so the operator can correct
+  its record. Before the first policy takes effect the robot applies zero
+  torque, and the predictors know it.
 - A receipt carries a digest of the operator's predictor at the step it
   adopted the estimate; when the robot's own rebuild disagrees, the robot has
   detected a desync: it repeats its last policy receipt and sends an
@@ -124,14 +126,14 @@ class RobotNode:
         self.desync_events: list[DesyncEvent] = []
         self._unconfirmed: dict[int, Gaussian] = {}  # step -> estimate sent, no receipt yet
         self._newest_sent: int | None = None
-        self._receipts: dict[int, ReceiptMsg] = {}  # policy k0 -> the receipt sent for it
+        self._receipts: dict[tuple[int, int], ReceiptMsg] = {}  # (origin, k0) -> its receipt
         self._desync_since: int | None = None
         self._resync_due = False
 
     # ------------------------------------------------------------ state
     @property
     def policy(self):
-        """The newest policy on the robot (it may take effect only at its k0)."""
+        """The newest policy segment on the robot (it may take effect only at its k0)."""
         last = self.timeline.last
         return None if last is None else last.policy
 
@@ -229,25 +231,21 @@ class RobotNode:
         if pol is None:
             return
         k0 = int(msg.k0)
-        earlier = self._receipts.get(k0)
-        if earlier is not None:  # the operator repeats a policy whose receipt it missed
+        origin = msg.origin_step
+        earlier = self._receipts.get((origin, k0))
+        if earlier is not None:  # the operator repeats a segment whose receipt it missed
             self.counters.reject("duplicate")
             out.append(earlier)
             return
-        last = self.timeline.last
-        if last is not None and k0 <= last.k0:
-            status, k_sw = ReceiptStatus.REFUSED, k
-            self.counters.reject("superseded")
+        self.counters.received += 1
+        if k0 >= k:
+            status, k_sw = ReceiptStatus.ADOPTED, k0
         else:
-            self.counters.received += 1
-            if k0 >= k:
-                status, k_sw = ReceiptStatus.ADOPTED, k0
-            else:
-                status, k_sw = ReceiptStatus.LATE, k
-                self.counters.late_policies += 1
-            self.timeline.add(k0, k_sw, pol)
-        receipt = ReceiptMsg(MsgType.POLICY, k0, k_sw, status, 0)
-        self._receipts[k0] = receipt
+            status, k_sw = ReceiptStatus.LATE, k
+            self.counters.late_policies += 1
+        self.timeline.add(origin, k0, k_sw, pol)
+        receipt = ReceiptMsg(MsgType.POLICY, k0, k_sw, status, origin)
+        self._receipts[(origin, k0)] = receipt
         out.append(receipt)
 
     def _on_estimate_receipt(self, k: int, msg: ReceiptMsg, out: list[Message]) -> None:
@@ -267,7 +265,7 @@ class RobotNode:
         self.p_check = repropagate(self.predictor, base, k, self.timeline, visit=visit)
         if not self._unconfirmed:
             self.p_pending = self.p_check
-        agrees = bool(seen) and belief_digest(seen[0].mean, seen[0].cov) == msg.digest
+        agrees = bool(seen) and belief_digest(seen[0].mean, seen[0].cov) == msg.ref
         if not seen:
             # the operator adopted it at a step the robot has not reached: cannot happen
             # with one clock; treat it as a disagreement
@@ -281,9 +279,11 @@ class RobotNode:
             self._desync_since = int(msg.at)
             self.counters.desyncs_detected += 1
         self._resync_due = True
-        last = self.timeline.last
-        if last is not None and last.k0 in self._receipts:
-            out.append(self._receipts[last.k0])
+        # the operator may not know when a segment took effect: tell it again for every
+        # segment that took effect since the estimate it adopted
+        for seg in self.timeline.segments:
+            if seg.k_sw >= msg.step and (seg.origin, seg.k0) in self._receipts:
+                out.append(self._receipts[(seg.origin, seg.k0)])
 
     def close_events(self, k_end: int) -> None:
         """End an open desync at the end of the episode (it is then unresolved)."""

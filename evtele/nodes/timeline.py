@@ -2,21 +2,29 @@
 
 Both nodes propagate the operator's state predictor (11) with the input the
 operator can compute itself, ``u_k = pi~(k, x_check_k)`` (19). Over a link
-with delay, *which* ``pi~`` applies at step ``k`` is a matter of record: a
-policy takes effect at its first step ``k0`` if it arrived by then, later if
-it arrived late, never if it was lost or refused. :class:`PolicyTimeline`
-holds that record (the robot's is the truth; the operator's is its belief,
-corrected by the robot's receipts), and :func:`repropagate` rebuilds the
-predictor from an estimate at an earlier step along it. Both nodes run the
-same code on the same numbers, so they arrive at the same floats.
+with delay, *which* ``pi~`` applies at step ``k`` is a matter of record. A
+policy travels as one or more *segments* (``interfaces/PROTOCOL.md``, section
+5): each covers steps ``k0 .. k0+M-1`` of the policy computed at decision step
+``origin``. A segment takes effect at ``k_sw = max(k0, step it arrived)``;
+at step ``k`` the robot runs, among the segments that have taken effect by
+``k``, the one of the newest origin, and of that origin the one that starts
+last (a segment held past its end keeps its last row). Before any segment
+takes effect the robot applies zero torque.
 
-:class:`SwitchedPolicy` is the policy the robot will run from a decision
-step on when a new policy takes effect only at a later step: the operator
-evaluates ``J`` of exactly that (17).
+:class:`PolicyTimeline` holds that record: the robot's is the truth, the
+operator's its belief (``k_sw = k0`` until a receipt says otherwise).
+:func:`repropagate` rebuilds the predictor from an estimate at an earlier
+step along it. Both nodes run the same code on the same numbers, so they
+arrive at the same floats.
+
+:class:`TimelinePolicy` is what the robot will run from a decision step on,
+as a :class:`~evtele.control.policies.Policy` whose cost J (17) the operator
+can evaluate.
 """
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,121 +34,196 @@ from evtele.control.policies import Policy
 from evtele.estimation.base import Estimator
 from evtele.estimation.belief import Gaussian
 
-__all__ = ["PolicySwitch", "PolicyTimeline", "SwitchedPolicy", "repropagate"]
+__all__ = ["Segment", "PolicyTimeline", "TimelinePolicy", "repropagate"]
 
 
 @dataclass(frozen=True)
-class PolicySwitch:
-    """``policy`` (first step ``k0``) is in force from step ``k_sw`` on."""
+class Segment:
+    """``policy`` (steps ``k0 ..``) of the policy computed at ``origin``, in force from ``k_sw``."""
 
+    origin: int
     k0: int
     k_sw: int
     policy: Policy
 
 
+class _Origin:
+    """The segments of one origin, sorted by switch step, with the running best start."""
+
+    def __init__(self) -> None:
+        self.keys: list[tuple[int, int]] = []  # (k_sw, k0), sorted
+        self.segs: list[Segment] = []
+        self._best: list[int] | None = None  # index of the largest k0 among segs[: i + 1]
+
+    def add(self, seg: Segment) -> None:
+        i = bisect.bisect_right(self.keys, (seg.k_sw, seg.k0))
+        self.keys.insert(i, (seg.k_sw, seg.k0))
+        self.segs.insert(i, seg)
+        if self._best is not None and i == len(self.segs) - 1:
+            prev = self._best[-1] if self._best else 0
+            self._best.append(i if not self._best or seg.k0 >= self.segs[prev].k0 else prev)
+        else:
+            self._best = None
+
+    def remove(self, k0: int) -> Segment | None:
+        for i, seg in enumerate(self.segs):
+            if seg.k0 == k0:
+                del self.keys[i]
+                del self.segs[i]
+                self._best = None
+                return seg
+        return None
+
+    def first_sw(self) -> int:
+        return self.keys[0][0]
+
+    def at(self, k: int) -> Segment | None:
+        i = bisect.bisect_right(self.keys, (k, 1 << 62)) - 1
+        if i < 0:
+            return None
+        if self._best is None:
+            best, out = 0, []
+            for j, seg in enumerate(self.segs):
+                if seg.k0 >= self.segs[best].k0:
+                    best = j
+                out.append(best)
+            self._best = out
+        return self.segs[self._best[i]]
+
+
 class PolicyTimeline:
-    """Switches ordered by step; before the first one the robot applies zero torque."""
+    """The segments received (robot) or sent (operator), and which is in force when."""
 
     def __init__(self, nu: int) -> None:
         self.nu = int(nu)
-        self._switches: list[PolicySwitch] = []
+        self._origins: dict[int, _Origin] = {}
+        self._order: list[int] = []  # origins, newest first
         self._zero = np.zeros(self.nu)
         self._zero.setflags(write=False)
+        self.last: Segment | None = None  # the segment added last
 
     def __len__(self) -> int:
-        return len(self._switches)
+        return sum(len(o.segs) for o in self._origins.values())
 
     @property
-    def switches(self) -> tuple[PolicySwitch, ...]:
-        return tuple(self._switches)
+    def segments(self) -> tuple[Segment, ...]:
+        return tuple(s for o in self._order for s in self._origins[o].segs)
 
     @property
-    def last(self) -> PolicySwitch | None:
-        return self._switches[-1] if self._switches else None
+    def newest_origin(self) -> int | None:
+        return self._order[0] if self._order else None
+
+    def find(self, origin: int, k0: int) -> Segment | None:
+        o = self._origins.get(origin)
+        if o is None:
+            return None
+        for seg in o.segs:
+            if seg.k0 == k0:
+                return seg
+        return None
+
+    def segment_at(self, k: int) -> Segment | None:
+        """The segment in force at step ``k`` (``None``: none yet, zero torque)."""
+        for origin in self._order:
+            o = self._origins[origin]
+            if o.first_sw() <= k:
+                return o.at(k)
+        return None
 
     def policy_at(self, k: int) -> Policy | None:
-        """The policy in force at step ``k`` (``None``: none yet, zero torque)."""
-        for sw in reversed(self._switches):
-            if sw.k_sw <= k:
-                return sw.policy
-        return None
+        seg = self.segment_at(k)
+        return None if seg is None else seg.policy
 
     def input(self, k: int, x: np.ndarray) -> np.ndarray:
-        """``pi~(k, x)``, or zero torque where no policy is in force."""
-        pol = self.policy_at(k)
-        if pol is None:
+        """``pi~(k, x)``, or zero torque where no segment is in force."""
+        seg = self.segment_at(k)
+        if seg is None:
             return self._zero.copy()
-        return pol(k, x)
+        return seg.policy(k, x)
 
-    def add(self, k0: int, k_sw: int, policy: Policy) -> None:
-        """Record that ``policy`` takes effect at ``k_sw`` (after every earlier switch)."""
-        if self._switches and k_sw < self._switches[-1].k_sw:
-            raise ValueError(
-                f"a switch at step {k_sw} comes before the last one ({self._switches[-1].k_sw})"
-            )
-        self._switches.append(PolicySwitch(int(k0), int(k_sw), policy))
+    def add(self, origin: int, k0: int, k_sw: int, policy: Policy) -> Segment:
+        """Record that ``policy`` (segment ``k0`` of ``origin``) takes effect at ``k_sw``."""
+        o = self._origins.get(origin)
+        if o is None:
+            o = self._origins[origin] = _Origin()
+            bisect.insort(self._order, origin, key=lambda x: -x)
+        seg = Segment(int(origin), int(k0), int(k_sw), policy)
+        o.add(seg)
+        self.last = seg
+        return seg
 
-    def find(self, k0: int) -> PolicySwitch | None:
-        for sw in self._switches:
-            if sw.k0 == k0:
-                return sw
-        return None
+    def correct(self, origin: int, k0: int, k_sw: int | None) -> int | None:
+        """Move segment ``k0`` of ``origin`` to switch at ``k_sw`` (``None``: remove it).
 
-    def correct(self, k0: int, k_sw: int | None) -> int | None:
-        """Move the switch of the policy starting at ``k0`` to ``k_sw`` (``None``: remove it).
-
-        Returns the first step whose input may have changed, or ``None`` if
-        nothing changed.
+        Returns the first step whose policy may have changed, or ``None``.
         """
-        for i, sw in enumerate(self._switches):
-            if sw.k0 != k0:
-                continue
-            if k_sw is not None and sw.k_sw == k_sw:
+        o = self._origins.get(origin)
+        if o is None:
+            return None
+        old = o.remove(k0)
+        if old is None:
+            return None
+        if k_sw is not None:
+            o.add(Segment(old.origin, old.k0, int(k_sw), old.policy))
+            if k_sw == old.k_sw:
                 return None
-            del self._switches[i]
-            if k_sw is not None:
-                self._switches.append(PolicySwitch(sw.k0, int(k_sw), sw.policy))
-                self._switches.sort(key=lambda s: (s.k_sw, s.k0))
-                return min(sw.k_sw, int(k_sw))
-            return sw.k_sw
-        return None
+            return min(old.k_sw, int(k_sw))
+        if not o.segs:
+            del self._origins[origin]
+            self._order.remove(origin)
+        return old.k_sw
+
+    def copy(self) -> PolicyTimeline:
+        """An independent timeline with the same segments (for what-if evaluations)."""
+        out = PolicyTimeline(self.nu)
+        for origin in reversed(self._order):
+            for seg in self._origins[origin].segs:
+                out.add(seg.origin, seg.k0, seg.k_sw, seg.policy)
+        out.last = self.last
+        return out
+
+    def single_from(self, k: int) -> bool:
+        """No segment takes effect after step ``k``: one segment is in force from ``k`` on."""
+        return all(k_sw <= k for o in self._origins.values() for k_sw, _ in o.keys)
+
+    def switch_steps(self, k_from: int, k_to: int) -> list[int]:
+        """Steps in ``(k_from, k_to)`` where the segment in force may change."""
+        steps = set()
+        for o in self._origins.values():
+            for k_sw, _ in o.keys:
+                if k_from < k_sw < k_to:
+                    steps.add(k_sw)
+        return sorted(steps)
 
 
-class SwitchedPolicy(Policy):
-    """``before`` (or zero torque if ``None``) for steps ``< k_sw``, ``after`` from ``k_sw``."""
+class TimelinePolicy(Policy):
+    """What ``timeline`` runs from ``k_start`` on, as one policy (for J, eq. (17))."""
 
-    def __init__(self, before: Policy | None, after: Policy, k_sw: int, k_start: int) -> None:
-        super().__init__(k_start, max(1, after.k_end - k_start), after.nu, after.u_min, after.u_max)
-        self.before = before
-        self.after = after
-        self.k_sw = int(k_sw)
-
-    def _part(self, k: int) -> Policy | None:
-        return self.after if k >= self.k_sw else self.before
+    def __init__(self, timeline: PolicyTimeline, k_start: int, k_end: int, u_min, u_max) -> None:
+        super().__init__(k_start, max(1, k_end - k_start), timeline.nu, u_min, u_max)
+        self.timeline = timeline
 
     def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
-        part = self._part(k)
-        if part is None:
-            return np.zeros(self.nu)
-        return part(k, x)
+        return self.timeline.input(k, x)
 
     def affine_terms(self, i: int) -> tuple[np.ndarray | None, np.ndarray]:
         k = self.k0 + i
-        part = self._part(k)
-        if part is None:
+        seg = self.timeline.segment_at(k)
+        if seg is None:
             return None, np.zeros(self.nu)
-        return part.affine_terms(part.index(k))
+        return seg.policy.affine_terms(seg.policy.index(k))
 
     def affine_rows(self, k: int, n: int, nx: int, F_out: np.ndarray, r_out: np.ndarray) -> None:
-        m = max(0, min(n, self.k_sw - k))  # rows that come from ``before``
-        if m:
-            if self.before is None:
-                F_out[:m] = 0.0
-                r_out[:m] = 0.0
+        # split [k, k + n) where the segment in force may change; fill each piece at once
+        cuts = [k, *self.timeline.switch_steps(k, k + n), k + n]
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            seg = self.timeline.segment_at(a)
+            i, j = a - k, b - k
+            if seg is None:
+                F_out[i:j] = 0.0
+                r_out[i:j] = 0.0
             else:
-                self.before.affine_rows(k, m, nx, F_out[:m], r_out[:m])
-        if m < n:
-            self.after.affine_rows(k + m, n - m, nx, F_out[m:n], r_out[m:n])
+                seg.policy.affine_rows(a, j - i, nx, F_out[i:j], r_out[i:j])
 
 
 def repropagate(

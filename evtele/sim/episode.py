@@ -487,6 +487,7 @@ def make_nodes(
     settings = getattr(link, "settings", None)
     if settings is not None:
         rtt_s = 2.0 * (settings.latency_s + settings.jitter_s) + link.lead_s("robot", 80, 0.0)
+    nx, nu = int(belief0.n), int(np.asarray(u_min).shape[0])
     rn = RobotNode(
         estimator,
         predictor_robot,
@@ -509,8 +510,31 @@ def make_nodes(
         encoded_size=codec.encoded_size,
         lead_steps=lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
         receipt_timeout=max(1, math.ceil((rtt_s + 0.05) / ts) + 5),
+        segment_steps=segment_steps_for(link, nx, nu, codec.float_format),
+        k_end=getattr(controller, "k_end", None),
     )
     return rn, op
+
+
+def segment_steps_for(link: Link, nx: int, nu: int, float_format: str) -> int:
+    """Policy segment length: the link's ``segment_steps`` if set; otherwise whole policies
+    on an ideal or lossless link, and on a lossy one the longest segment whose frames all
+    arrive with probability >= 1/2 (at least one step)."""
+    settings = getattr(link, "settings", None)
+    if settings is None:
+        return 0
+    if settings.segment_steps is not None:
+        return int(settings.segment_steps)
+    if settings.loss == 0.0:
+        return 0
+    width = 4 if float_format == "float32" else 8
+    best = 1
+    for steps in range(1, 500):
+        nbytes = 24 + width * steps * nu * (nx + 1)
+        if (1.0 - settings.loss) ** link.frames_per_message(nbytes) < 0.5:
+            break
+        best = steps
+    return best
 
 
 # task-file [solver] key -> ILQGSettings field

@@ -143,6 +143,7 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "loss": (False, "float"),
         "burst_length": (False, "float"),
         "seed": (False, "int"),
+        "segment_steps": (False, "int"),
     },
 }
 # [link] key -> LinkSettings field
@@ -153,6 +154,7 @@ _LINK_KEYS = {
     "loss": "loss",
     "burst_length": "burst_length",
     "seed": "seed",
+    "segment_steps": "segment_steps",
 }
 _WINDOW_KEYS = {"start_s": "float", "end_s": "float", "scale": "float", "robot_knows": "bool"}
 

@@ -147,6 +147,7 @@ _LINK_FLAGS = {
     "loss": "loss",
     "burst_length": "burst_length",
     "link_seed": "seed",
+    "segment_steps": "segment_steps",
 }
 
 
@@ -171,6 +172,13 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
         help="mean burst length in frames (Gilbert-Elliott); 1 = independent loss",
     )
     group.add_argument("--link-seed", type=int, default=None, help="seed of the link's draws")
+    group.add_argument(
+        "--segment-steps",
+        type=int,
+        default=None,
+        help="send policies in segments of N steps (0: whole; default: whole on a lossless "
+        "link, else the longest segment a lossy link delivers at least every other time)",
+    )
 
 
 def link_from_args(args: argparse.Namespace, base: Any, transport: str) -> Any:
@@ -188,7 +196,7 @@ def link_from_args(args: argparse.Namespace, base: Any, transport: str) -> Any:
     if not given:
         return base
     if base is None:
-        timed = transport == "can" or any(k != "kind" and k != "seed" for k in given)
+        timed = transport == "can" or any(k not in ("kind", "seed", "segment_steps") for k in given)
         base = LinkSettings(kind="timed" if timed else "ideal")
     try:
         return replace(base, **given)

@@ -28,6 +28,7 @@ acts at ``k Ts + 2 Ts/3``.
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from abc import ABC, abstractmethod
@@ -73,7 +74,8 @@ class LinkSettings:
     loss: float = 0.0
     burst_length: float = 1.0
     seed: int = 0
-    n_bs_s: float = 0.05  # ISO-TP N_Bs: how long a sender waits for flow control
+    n_bs_s: float = 0.1  # ISO-TP N_Bs: how long a sender waits for flow control
+    segment_steps: int | None = None  # policy segments; None: automatic, 0: whole policies
 
     def __post_init__(self) -> None:
         if self.kind not in LINK_NAMES:
@@ -90,6 +92,11 @@ class LinkSettings:
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"link seed={self.seed!r} must be an integer >= 0")
+        seg = self.segment_steps
+        if seg is not None and (isinstance(seg, bool) or not isinstance(seg, int) or seg < 0):
+            raise ConfigError(
+                f"link segment_steps={seg!r} must be an integer >= 0 (0: whole policies)"
+            )
         if self.kind == "ideal" and (self.latency_s or self.jitter_s or self.loss):
             raise ConfigError(
                 "an ideal link has no latency, jitter or loss; use --link timed with them"
@@ -168,6 +175,11 @@ class Link(ABC):
         """How long a ``nbytes`` message from ``side`` sent at ``t_s`` should take (no loss)."""
         return 0.0
 
+    def frames_per_message(self, nbytes: int) -> int:
+        """Frames of one message of ``nbytes`` (flow control included)."""
+        groups, fc = self.transport.link_model.profile.frame_lengths(nbytes)
+        return sum(count for _, count in groups) + fc
+
     def lead_steps(self, side: Side, nbytes: int, k: int, phase: int, deadline_phase: int) -> int:
         """Steps after ``k`` from which a message sent in ``phase`` of ``k`` is there by
         ``deadline_phase`` of that step."""
@@ -243,6 +255,8 @@ class _Transfer:
     msg: Message
     frames: list[tuple[int, int, str]]  # (can id, data length, role)
     ready_s: float
+    remaining_s: float = 0.0  # bus time of the frames not sent yet
+    priority: tuple[float, int] = (0.0, 0)  # the sender's queue order (lowest first)
     i: int = 0
     failed: bool = False
     timeout_after: bool = False  # the sender waits N_Bs after its last frame, then gives up
@@ -293,6 +307,7 @@ class TimedLink(Link):
         self._p_bg = 1.0 / L  # probability to leave the bad state after a frame
         self._p_gb = 0.0 if p == 0 else p / (L * (1.0 - p))  # ... to enter it
         self._frame_time: dict[int, float] = {}
+        self._message_time: dict[int, float] = {}
         self._acks_due: list[tuple[float, int]] = []  # (ready time, can id)
 
     # ------------------------------------------------------------ frames
@@ -342,7 +357,21 @@ class TimedLink(Link):
             raise ConfigError(f"the {side} node cannot send a {kind}")
         frames = self.frames_of(side, kind, self.log.nbytes[row])
         self.log.frames[row] = len(frames)
-        self._channels[(side, kind)].queue.append(_Transfer(row, side, msg, frames, t_s))
+        total = sum(self._time_of(length) for _, length, _ in frames)
+        self._n += 1
+        priority = (0.0, self._n)  # first in, first out
+        if isinstance(msg, PolicyMsg):
+            # The operator's queue serves the steps the robot needs first: a segment sent
+            # again overtakes segments for later steps; one whose steps are all past goes last
+            # (it only settles the record).
+            now = math.floor(t_s / self.ts_s + 1e-9)
+            expired = msg.k0 + msg.horizon <= now
+            priority = ((1e12 if expired else 0.0) + msg.k0, self._n)
+        tr = _Transfer(row, side, msg, frames, t_s, total, priority)
+        q = self._channels[(side, kind)].queue
+        lo = 1 if q and q[0].i > 0 else 0  # a transfer under way is not interrupted
+        keys = [x.priority for x in q[lo:]]
+        q.insert(lo + bisect.bisect_right(keys, priority), tr)
 
     def _advance(self, t_s: float) -> None:
         """Run the bus until every frame that starts before ``t_s`` has been sent."""
@@ -388,6 +417,7 @@ class TimedLink(Link):
         _, length, role = tr.frames[tr.i]
         end, lost = self._put_frame(start_s, length)
         self.log.bus_time_s[tr.row] += end - start_s
+        tr.remaining_s -= end - start_s
         if lost and not tr.failed:
             tr.failed = True
             if role == _CF:
@@ -401,6 +431,7 @@ class TimedLink(Link):
                 # a lost SF loses the message; a lost FF or FC leaves the sender waiting N_Bs
                 tr.frames = tr.frames[: tr.i + 1]
                 tr.timeout_after = role != _SF
+            tr.remaining_s = sum(self._time_of(n) for _, n, _ in tr.frames[tr.i + 1 :])
         tr.i += 1
         tr.ready_s = end
         if tr.i < len(tr.frames):
@@ -436,11 +467,18 @@ class TimedLink(Link):
         kind = "policy" if side == "operator" else "estimate"
         ch = self._channels[(side, kind)]
         backlog = max(0.0, self._bus_free_s - t_s, ch.blocked_until_s - t_s)
-        for tr in ch.queue:
-            backlog += sum(self._time_of(length) for _, length, _ in tr.frames[tr.i :])
-        own = sum(self._time_of(length) for _, length, _ in self.frames_of(side, kind, nbytes))
+        backlog += sum(tr.remaining_s for tr in ch.queue)
         s = self.settings
-        return 1.25 * (backlog + own) + s.latency_s + s.jitter_s
+        return 1.25 * (backlog + self.message_time_s(nbytes)) + s.latency_s + s.jitter_s
+
+    def message_time_s(self, nbytes: int) -> float:
+        """Bus time of the frames of one ``nbytes`` message (flow control included)."""
+        t = self._message_time.get(nbytes)
+        if t is None:
+            groups, fc = self._profile.frame_lengths(nbytes)
+            t = sum(n * self._time_of(length) for length, n in groups) + fc * self._time_of(8)
+            self._message_time[nbytes] = t
+        return t
 
     def stats(self, duration_s: float) -> dict[str, Any]:
         out = super().stats(duration_s)
