@@ -234,7 +234,9 @@ class OperatorNode:
         k_end = self.k_end if self.k_end is not None else new.k0 + new.horizon
         old = None if len(self.timeline) == 0 else self._executed(self.timeline, k, k_end, new)
         J_old = None if old is None else float(self.controller.cost_of(old, k, x))
-        if k_valid == k and len(parts) == 1:
+        if not parts:
+            candidate = old if old is not None else new
+        elif k_valid == k and len(parts) == 1 and parts[0] is new:
             candidate = new  # the solver's own cost (the ideal link: the paper's case)
         else:
             trial = self.timeline.copy()
@@ -300,6 +302,9 @@ class OperatorNode:
                     need = self.lead_steps(k, size * (i + 1)) - i * self.segment_steps
                     lead = max(lead, need)
         k_valid = k + lead
+        if new.horizon == 1:
+            # a constant-gain policy (8) holds its one row for ever: one message
+            return k_valid, [_tail(new, k_valid) if k_valid > k else new]  # type: ignore[list-item]
         if k_valid >= end:
             return k_valid, []
         if k_valid == k and not self.segment_steps:

@@ -31,8 +31,9 @@ CTRL_FC: Final = 0x121  # robot -> operator: ISO-TP flow control for them
 CTRL_ACK: Final = 0x122  # robot -> operator: ACK_POLICY frames
 EST_RCPT: Final = 0x113  # operator -> robot: ISO-TP frames of RECEIPT_ESTIMATE messages
 EST_RCPT_FC: Final = 0x114  # robot -> operator: ISO-TP flow control for them
-CTRL_RCPT: Final = 0x123  # robot -> operator: ISO-TP frames of RECEIPT_POLICY messages
-CTRL_RCPT_FC: Final = 0x124  # operator -> robot: ISO-TP flow control for them
+# below every policy frame, so a receipt never waits for a policy stream to end
+CTRL_RCPT: Final = 0x118  # robot -> operator: ISO-TP frames of RECEIPT_POLICY messages
+CTRL_RCPT_FC: Final = 0x119  # operator -> robot: ISO-TP flow control for them
 
 _LINK: Final[dict[int, Literal["est", "ctrl"]]] = {
     EST_DATA: "est",

@@ -1,0 +1,292 @@
+"""The link between the nodes: ideal lockstep, and a timed, lossy CAN bus (protocol v2).
+
+What is checked is what the code decides: when a message arrives, which one
+wins the bus, what a lost frame costs, that the operator's predictor equals
+the robot's copy at every settled step however the link behaves, and that a
+desync is found by the nodes themselves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evtele.cli import main
+from evtele.errors import ConfigError
+from evtele.robot import SHIPPED_ROBOTS_DIR
+from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT, build_setup, run_closed_loop, run_episode
+from evtele.sim.task import load_task
+from evtele.transport import create_transport
+from evtele.transport.base import SeqWindow
+from evtele.transport.link import LinkSettings, TimedLink
+from evtele.wire import EstimateMsg, PolicyMsg, ReceiptMsg
+
+DATA = Path(__file__).parent / "data"
+
+
+def _paper(**over):
+    return load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml").with_overrides(**over)
+
+
+def _digest(a: np.ndarray) -> str:
+    a = np.ascontiguousarray(a)
+    return hashlib.sha256(a.tobytes() + str(a.dtype).encode() + str(a.shape).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------ window
+def test_sequence_window_accepts_new_and_overtaken_once_and_refuses_repeats() -> None:
+    w = SeqWindow(size=64)
+    assert w.check(65530) is None
+    assert [w.check(s) for s in (65531, 65535, 0, 3)] == [None] * 4  # wraps modulo 2^16
+    assert w.check(3) == "duplicate"
+    assert w.check(1) is None  # overtaken on the way: accepted once
+    assert w.check(1) == "duplicate"
+    assert w.check(65531) == "duplicate"
+    assert w.check((3 - 64) & 0xFFFF) == "stale"
+    assert w.check(3 + 0x7FFF) is None  # ahead by 32767: new
+    assert w.check(3) == "stale"
+
+
+# -------------------------------------------------------------- bus model
+def _timed(**kw) -> TimedLink:
+    tr = create_transport("memory", **kw.pop("transport", {}))
+    return TimedLink(tr, 0.01, LinkSettings("timed", **kw))
+
+
+def _est(k: int = 0) -> EstimateMsg:
+    return EstimateMsg(k, np.zeros(4), np.eye(4))
+
+
+def _policy(k0: int, M: int, origin: int | None = None) -> PolicyMsg:
+    return PolicyMsg(k0, np.zeros((M, 2, 4)), np.zeros((M, 2)), origin)
+
+
+def test_a_message_arrives_after_its_bus_time_plus_latency() -> None:
+    link = _timed(latency_s=0.02)
+    link.submit("robot", [_est()], 0.0)
+    assert link.collect("operator", 0.02) == []  # not before bus time + latency
+    got = link.collect("operator", 0.05)
+    assert len(got) == 1 and isinstance(got[0], EstimateMsg)
+    bus = link.log.bus_time_s[0]
+    assert link.log.frames[0] == 12  # FF + FC + 10 CFs for 72 bytes on classic CAN
+    assert link.log.delivered_s[0] == pytest.approx(bus + 0.02)
+    assert bus == pytest.approx(link.message_time_s(72))
+
+
+def test_lower_identifier_wins_the_bus_frame_by_frame() -> None:
+    link = _timed()
+    link.submit("operator", [_policy(0, 200)], 0.0)  # 8 kB on 0x120: about 0.3 s
+    link.submit("robot", [_est()], 0.001)  # 0x110 arrives while the policy is on the bus
+    link.collect("operator", 0.01)
+    t_est, t_pol = link.log.delivered_s[1], None
+    assert t_est < 0.01  # the estimate did not wait for the policy
+    link.collect("robot", 1.0)
+    t_pol = link.log.delivered_s[0]
+    assert t_pol > 0.25 and t_est < t_pol
+
+
+def test_a_lost_first_frame_blocks_the_sender_for_n_bs(monkeypatch) -> None:
+    link = _timed(n_bs_s=0.1)
+    draws = iter([True] + [False] * 1000)
+    monkeypatch.setattr(link, "_lost", lambda: next(draws))
+    link.submit("robot", [_est(0), _est(1)], 0.0)
+    link.collect("operator", 1.0)
+    assert np.isnan(link.log.delivered_s[0])  # the first is lost
+    # the second could only start after the sender's N_Bs timeout
+    assert link.log.delivered_s[1] > 0.1
+    assert link.stats(1.0)["messages_lost"] == 1 and link.frames_lost == 1
+
+
+def test_frame_loss_rate_and_burst_length_are_what_was_asked() -> None:
+    for burst in (1.0, 20.0):
+        link = _timed(loss=0.05, burst_length=burst, seed=3)
+        draws = np.array([link._lost() for _ in range(200_000)])
+        assert draws.mean() == pytest.approx(0.05, rel=0.1)
+        edges = np.flatnonzero(np.diff(np.r_[0, draws.astype(int), 0]))
+        runs = edges[1::2] - edges[::2]
+        assert runs.mean() == pytest.approx(1 / 0.95 if burst == 1 else 20.0, rel=0.15)
+
+
+def test_link_settings_refuse_bad_values_with_one_line() -> None:
+    for kw in (
+        {"loss": 1.0},
+        {"loss": -0.1},
+        {"latency_s": -1.0},
+        {"jitter_s": float("nan")},
+        {"burst_length": 0.5},
+        {"seed": -1},
+        {"segment_steps": -2},
+    ):
+        with pytest.raises(ConfigError) as err:
+            LinkSettings("timed", **kw)
+        assert "\n" not in str(err.value)
+    with pytest.raises(ConfigError, match="ideal link has no latency"):
+        LinkSettings("ideal", latency_s=0.01)
+
+
+# --------------------------------------------------------- ideal = protocol v1
+def test_ideal_link_reproduces_the_v1_episodes_bit_for_bit() -> None:
+    golden = json.loads((DATA / "v1_paper_arrays.json").read_text())["episodes"]
+    task = _paper()
+    for name, arrays in golden.items():
+        transport, seed = name.split("_")
+        t = task if transport == "memory" else task.with_overrides(duration_s=5.0)
+        res = run_episode(t, int(seed), transport=transport, link=LinkSettings("ideal"))
+        differ = [k for k, h in arrays.items() if _digest(res.arrays[k]) != h]
+        assert not differ, (name, differ)
+
+
+# ------------------------------------------------------------- timed, lossless
+def test_timed_can_paper_scenario_first_policy_takes_bus_time_robot_waits_with_zero_torque():
+    res = run_episode(_paper(), 0, link=LinkSettings("timed"))
+    a, s = res.arrays, res.summary
+    pol = np.flatnonzero(a["msg_kind"] == 1)
+    first = pol[0]
+    assert a["msg_latency_s"][first] >= 2.5  # some 65 kB at 500 kbit/s
+    lat, bus = a["msg_latency_s"], a["msg_bus_time_s"]
+    assert np.all(lat[~np.isnan(lat)] >= bus[~np.isnan(lat)] - 1e-12)
+    k_valid = a["k_valid_ctrl"][0]
+    assert a["msg_delivered_step"][first] < k_valid  # it arrives before it is due
+    assert np.all(a["u"][:k_valid] == 0.0) and np.any(a["u"][k_valid] != 0.0)
+    assert s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"]
+    assert s["late_policies"] == 0 and s["messages_lost"] == 0
+    assert s["latency_ctrl_s_max"] == pytest.approx(a["msg_latency_s"][first])
+
+
+def test_late_estimates_are_repropagated_not_rejected():
+    """20 ms latency: every estimate lands steps after it was taken."""
+    task = _paper(duration_s=6.0, delta_est=1.0)
+    res = run_episode(task, 1, link=LinkSettings("timed", latency_s=0.02, jitter_s=0.01))
+    s, a = res.summary, res.arrays
+    est = a["msg_kind"] == 0
+    assert est.sum() >= 8
+    assert np.all(a["msg_delivered_step"][est] > a["msg_sent_step"][est])  # all late
+    rejected = s["rejected_by_node"]["operator"]
+    assert not rejected.get("future_step") and not rejected.get("wrong_step")
+    assert s["predictors_agree"] and s["predictor_mismatches"] == 0
+    assert s["desync_events"] == 0  # the operator's rebuild is the robot's, to the bit
+    assert s["fact1_settled_ok"] and s["settled_steps"] > task.n_steps // 2
+
+
+# ------------------------------------------------------------------ lossy
+@pytest.mark.slow
+@pytest.mark.parametrize("loss,burst", [(0.10, 1.0), (0.05, 20.0)])
+def test_lossy_link_episodes_complete_and_keep_the_guarantees(loss, burst):
+    task = _paper(duration_s=6.0, delta_est=1.0)
+    for seed in (0, 1):
+        res = run_episode(
+            task,
+            seed,
+            transport_options={"fd": True},
+            link=LinkSettings("timed", latency_s=0.02, loss=loss, burst_length=burst, seed=seed),
+        )
+        s = res.summary
+        assert s["n_est"] >= 5
+        assert s["frames_lost"] > 0 and s["messages_lost"] > 0
+        assert s["retransmissions"] > 0
+        assert s["fact1_settled_ok"] and s["fact2_ok"]
+        assert s["predictors_agree"]  # no desync the nodes did not find
+        rejected = s["rejected_by_node"]["operator"]
+        assert not rejected.get("future_step") and not rejected.get("wrong_step")
+        assert s["n_ctrl"] >= 1 and np.isfinite(s["final_error"])
+
+
+class _DelayedPolicyLink(TimedLink):
+    """Timed, except that the first policy after ``hold_from`` arrives ``delay`` steps after
+    its first step and the robot's first ``n_drop`` receipts for it (LATE) are lost."""
+
+    def __init__(self, transport, ts_s, hold_from: int, delay: int, n_drop: int) -> None:
+        super().__init__(transport, ts_s, LinkSettings("timed", latency_s=0.02))
+        self.hold_from, self.delay, self.n_drop = hold_from, delay, n_drop
+        self.held: list[tuple[float, PolicyMsg]] = []
+        self.late_k0: int | None = None
+        self.dropped = 0
+
+    def submit(self, side, msgs, t_s):
+        keep = []
+        for m in msgs:
+            if isinstance(m, PolicyMsg) and m.k0 >= self.hold_from and self.late_k0 is None:
+                # it reaches the robot ``delay`` steps after it should have taken effect
+                self.held.append(((m.k0 + self.delay) * self.ts_s, m))
+                self.late_k0 = m.k0
+                continue
+            late_receipt = isinstance(m, ReceiptMsg) and m.step == self.late_k0 and m.status != 0
+            if late_receipt and self.dropped < self.n_drop:
+                self.dropped += 1  # never reaches the operator
+                continue
+            keep.append(m)
+        due = [m for t, m in self.held if t <= t_s]
+        self.held = [(t, m) for t, m in self.held if t > t_s]
+        super().submit(side, keep, t_s)
+        if due:
+            super().submit("operator", due, t_s)
+
+
+def test_a_desync_is_found_by_the_robot_through_the_digest_and_resolved():
+    task = _paper(duration_s=4.0, delta_est=0.5, delta_ctrl=0.0, replan_period_s=0.5)
+    setup = build_setup(task, 3, link=LinkSettings("timed", latency_s=0.02))
+    link = _DelayedPolicyLink(setup.transport, task.ts_s, hold_from=50, delay=7, n_drop=2)
+    setup.link = link
+    setup.operator.receipt_timeout = 200  # the operator does not ask again in this episode
+    res = run_closed_loop(setup)
+    s = res.summary
+    assert link.dropped == 2  # the late policy came, its receipt was lost
+    assert s["late_policies"] >= 1
+    assert setup.robot.counters.desyncs_detected >= 1  # found by the robot itself
+    assert s["desync_unresolved"] == 0 and s["desync_events"] >= 1
+    assert s["predictors_agree"] and s["fact1_settled_ok"]
+
+
+def test_kf_lqr_double_integrator_runs_unchanged_on_the_timed_link():
+    from evtele.sim.linear import build_linear_setup, double_integrator
+
+    setup = build_linear_setup(
+        double_integrator(0.01),
+        x0=np.array([1.0, 0.0]),
+        x_goal=np.zeros(2),
+        n_steps=600,
+        replan_every=100,
+        process_std=1e-3,
+        measurement_std=0.01,
+        C=np.array([[1.0, 0.0]]),
+        Q_lqr=np.diag([10.0, 1.0]),
+        R_lqr=np.array([[0.1]]),
+        delta_est=1.0,
+        delta_ctrl=1e-6,
+        seed=2,
+        link=LinkSettings("timed", latency_s=0.02, loss=0.05, seed=2),
+    )
+    s = run_closed_loop(setup).summary
+    assert s["n_est"] > 0 and s["n_ctrl"] >= 1
+    assert s["fact1_settled_ok"] and s["predictors_agree"]
+    assert s["final_error"] < 0.5 * s["start_goal_distance"]
+
+
+# ------------------------------------------------------------------- CLI
+@pytest.mark.parametrize(
+    "flags,needle",
+    [
+        (["--loss", "1.5"], "--loss"),
+        (["--latency", "-0.1"], "--latency"),
+        (["--link", "ideal", "--latency", "0.1"], "ideal link"),
+        (["--burst-length", "0"], "--burst-length"),
+    ],
+)
+def test_bad_link_flags_are_one_line_errors(flags, needle, capsys, tmp_path):
+    assert main(["run", "--duration", "0.5", "--out", str(tmp_path / "o"), *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_exits_with_the_documented_code_when_a_guarantee_fails(monkeypatch, capsys):
+    from evtele.triggers import EstimationTrigger
+
+    monkeypatch.setattr(EstimationTrigger, "decide", lambda self, a, b: (False, 99.0))
+    code = main(["run", "--duration", "1", "--delta-est", "0.5"])
+    assert code == GUARANTEE_VIOLATED_EXIT == 3
+    assert "FACT VIOLATION" in capsys.readouterr().err
