@@ -75,7 +75,8 @@ def aggregate(
 
     Returns, per group (in sorted key order), ``{"n_runs", "<m>_mean", "<m>_se"
     for m in metrics, "max_d_est", "max_d_ctrl" (largest over the runs),
-    "fact1_ok", "fact2_ok" (every run held the Fact)}``.
+    "fact1_ok", "fact2_ok" (every run held the Fact), "fact1_settled_ok",
+    "predictors_agree" (every run), "desync_events" (summed over the runs)}``.
     """
     groups: dict[Hashable, list[Mapping[str, Any]]] = {}
     for s in summaries:
@@ -92,6 +93,10 @@ def aggregate(
         agg["max_d_ctrl"] = max(float(r["max_d_ctrl"]) for r in rows)
         agg["fact1_ok"] = all(bool(r["fact1_ok"]) for r in rows)
         agg["fact2_ok"] = all(bool(r["fact2_ok"]) for r in rows)
+        # on a real link: Fact 1 at settled steps, and no desync the nodes did not find
+        agg["fact1_settled_ok"] = all(bool(r.get("fact1_settled_ok", r["fact1_ok"])) for r in rows)
+        agg["predictors_agree"] = all(bool(r.get("predictors_agree", True)) for r in rows)
+        agg["desync_events"] = int(sum(int(r.get("desync_events", 0)) for r in rows))
         out[key] = agg
     return out
 

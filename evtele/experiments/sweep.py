@@ -111,7 +111,15 @@ def aggregated_columns(first: Sequence[str] = ()) -> list[str]:
     cols = list(first) + ["delta_est", "delta_ctrl", "n_runs"]
     for m in AGGREGATED_METRICS:
         cols += [f"{m}_mean", f"{m}_se"]
-    return cols + ["max_d_est", "max_d_ctrl", "fact1_ok", "fact2_ok"]
+    return cols + [
+        "max_d_est",
+        "max_d_ctrl",
+        "fact1_ok",
+        "fact2_ok",
+        "fact1_settled_ok",
+        "predictors_agree",
+        "desync_events",
+    ]
 
 
 def aggregated_rows(summaries: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
