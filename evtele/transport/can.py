@@ -419,17 +419,29 @@ class CanTransport(Transport):
             time.sleep(0.01)
 
     def _link_idle(self) -> bool:
-        # Called repeatedly by sync(): idle only once no endpoint has anything
-        # half-done and the bus has been silent for _QUIET_S.
+        # Called repeatedly by sync(): idle once no endpoint is sending or holds an undecoded
+        # payload, and every frame on the bus has been read. A half-received transfer whose
+        # sender has stopped will not complete (a hostile first frame, a killed transfer), so
+        # it does not count; on the virtual bus the receive queues tell that all was read, on
+        # SocketCAN a quiet bus does.
         assert self._monitor is not None
         now = time.monotonic()
-        busy = any(ep._busy() for ep in self._endpoints.values() if isinstance(ep, CanEndpoint))
-        if busy or now - self._monitor.last_frame < _QUIET_S:
+        eps = [ep for ep in self._endpoints.values() if isinstance(ep, CanEndpoint)]
+        sending = any(ep._tx_stack.transmitting() or ep._rcpt_tx_stack.transmitting() for ep in eps)
+        waiting = any(ep._rx_stack.available() or ep._rcpt_rx_stack.available() for ep in eps)
+        queues = [getattr(ep.bus, "queue", None) for ep in eps]
+        if all(q is not None for q in queues):
+            unread = any(q.qsize() for q in queues)  # type: ignore[union-attr]
+            quiet_needed = 2 * _NOTIFIER_TIMEOUT_S
+        else:
+            unread = now - self._monitor.last_frame < _QUIET_S
+            quiet_needed = _QUIET_S
+        if sending or waiting or unread:
             self._idle_since = None
             return False
         if self._idle_since is None:
             self._idle_since = now
-        return now - self._idle_since >= _QUIET_S
+        return now - self._idle_since >= quiet_needed
 
     # ------------------------------------------------------------ public
     def wait_quiet(self, quiet_s: float = 0.05, timeout_s: float = 5.0) -> bool:
