@@ -8,8 +8,9 @@
     evtele demo [--out DIR]
     evtele replay DIR --html FILE
     evtele plot DIR [--png FILE]
-    evtele sweep --task FILE --param delta_est --values 0,1,2 --runs 50 [--jobs N] --out DIR
-    evtele reproduce [--runs 50] [--out DIR]
+    evtele sweep (--task FILE | --robot NAME) --param KEY --values V1,V2 [--param ...]
+                 --runs 50 [--jobs N | --scheduler ADDRESS|local:N] --out DIR
+    evtele reproduce [--runs 50] [--out DIR] [--scheduler ADDRESS|local:N]
 
 Every user error is one line on stderr (exit code 2), never a traceback.
 """
@@ -301,6 +302,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, help="override the task duration, s")
 
 
+def _add_scheduler_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scheduler",
+        help="run on Dask: a scheduler address (tcp://host:8786) or local:N for N local "
+        "worker processes on 127.0.0.1 (default: a local process pool)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from evtele.transport.config import add_link_arguments, add_transport_arguments
 
@@ -335,10 +344,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("sweep", help="Monte-Carlo sweep over a threshold")
-    p.add_argument("--task", required=True)
-    p.add_argument("--param", required=True, choices=["delta_est", "delta_ctrl"])
-    p.add_argument("--values", required=True, help="comma-separated values")
+    p = sub.add_parser("sweep", help="Monte-Carlo sweep over a grid of task keys")
+    p.add_argument("--task", help="task file (TOML), e.g. robots/two_link_arm/reach.toml")
+    p.add_argument("--robot", help="robot name; uses its reach.toml or a default task")
+    p.add_argument(
+        "--param",
+        action="append",
+        help="task key to sweep, dotted (triggers.delta_est, noise.measurement_std, ...); "
+        "repeat --param KEY --values ... for a grid",
+    )
+    p.add_argument(
+        "--values",
+        action="append",
+        help="comma-separated values of the --param before it (TOML values: 0.01, kl, [1, 2])",
+    )
     p.add_argument("--runs", type=int, default=50)
     p.add_argument("--jobs", type=int, default=0, help="parallel processes (0 = all cores)")
     p.add_argument("--out", required=True)
@@ -346,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed0", type=int, default=0, help="first seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_link_arguments(p)
+    _add_scheduler_option(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report")
@@ -356,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed0", type=int, default=0, help="first seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_link_arguments(p)
+    _add_scheduler_option(p)
     p.set_defaults(func=cmd_reproduce)
     return ap
 

@@ -24,6 +24,7 @@ from evtele.estimation.belief import Gaussian
 __all__ = [
     "Divergence",
     "KLDivergence",
+    "ReversedKLDivergence",
     "MeanNormDivergence",
     "MahalanobisDivergence",
     "kl_gaussian",
@@ -86,6 +87,28 @@ class KLDivergence(Divergence):
         return kl_gaussian(mu1, S1, mu2, S2)
 
 
+class ReversedKLDivergence(Divergence):
+    """The KL divergence (13) with its arguments swapped, ``KL(p2 || p1)``: the
+    information lost when the estimate is used in place of the prediction.
+
+    The paper writes ``d(p_hat, prediction)`` but does not say which order its KL
+    takes; this is the other one (the sensitivity study in docs/REPRODUCTION.md).
+    """
+
+    name = "kl_reversed"
+
+    def _eval(self, mu1, S1, mu2, S2):
+        kl, status = kl_gaussian_kernel(
+            np.ascontiguousarray(mu2, dtype=float),
+            np.ascontiguousarray(S2, dtype=float),
+            np.ascontiguousarray(mu1, dtype=float),
+            np.ascontiguousarray(S1, dtype=float),
+        )
+        if status == 1:  # the kernel's second argument, here the estimate
+            raise _status_error(2)
+        return float(kl)
+
+
 class MeanNormDivergence(Divergence):
     """Remark 1: ``||mu1 - mu2||`` (Euclidean norm of the mean difference)."""
 
@@ -111,7 +134,8 @@ class MahalanobisDivergence(Divergence):
 
 
 DIVERGENCES: dict[str, type[Divergence]] = {
-    cls.name: cls for cls in (KLDivergence, MeanNormDivergence, MahalanobisDivergence)
+    cls.name: cls
+    for cls in (KLDivergence, ReversedKLDivergence, MeanNormDivergence, MahalanobisDivergence)
 }
 
 

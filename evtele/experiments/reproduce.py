@@ -227,6 +227,7 @@ def reproduce(
     progress: bool = True,
     task=None,
     episode_fn=None,
+    scheduler: str | None = None,
 ) -> ReproduceResult:
     """Run (or complete) every episode of Sec. IV, then write CSVs, figures and report.md.
 
@@ -259,6 +260,7 @@ def reproduce(
         progress=progress,
         desc="reproduce",
         episode_fn=episode_fn,
+        scheduler=scheduler,
     )
     what = f"reproduce runs={runs} duration_s={base.duration_s:g}"
     with open(Path(out) / "sweep.log", "a") as f:
@@ -280,11 +282,11 @@ def reproduce(
         out / "results.csv", [result_row(s) for s in all_sorted], RESULT_COLUMNS
     )
     files["aggregated"] = write_csv(
-        out / "aggregated.csv", aggregated_rows(all_sorted), aggregated_columns()
+        out / "aggregated.csv", aggregated_rows(all_sorted, plan.all_keys()), aggregated_columns()
     )
 
-    fig7_rows = aggregated_rows([summaries[k] for k in plan.fig7_keys])
-    fig8_rows = aggregated_rows([summaries[k] for k in plan.fig8_keys])
+    fig7_rows = aggregated_rows([summaries[k] for k in plan.fig7_keys], plan.fig7_keys)
+    fig8_rows = aggregated_rows([summaries[k] for k in plan.fig8_keys], plan.fig8_keys)
     files["fig7.csv"] = write_csv(out / "fig7.csv", fig7_rows, FIG7_COLUMNS)
     files["fig8.csv"] = write_csv(out / "fig8.csv", fig8_rows, FIG8_COLUMNS)
     d6 = fig6_data(base, [records[k] for k in plan.fig6_keys])
@@ -410,6 +412,7 @@ def reproduce_main(args) -> int:
         duration_s=args.duration,
         seed0=getattr(args, "seed0", 0),
         progress=not getattr(args, "no_progress", False),
+        scheduler=getattr(args, "scheduler", None),
     )
     print(
         f"reproduce: {res.stats.total} episodes ({res.stats.skipped} reused, {res.stats.ran} run)"

@@ -1,5 +1,9 @@
 """Run many episodes of one task in parallel processes, skipping those already stored.
 
+Three ways to run them, all giving the same records byte for byte: in this
+process (``jobs=1``), on a pool of local worker processes (the default), or on
+Dask distributed (``scheduler=``, see :mod:`evtele.experiments.cluster`).
+
 Workers are started with the ``spawn`` context (Pinocchio, numba and BLAS
 threads are not fork-safe), ignore SIGINT (the parent handles it and
 terminates them), and exit by themselves if the parent dies (a watchdog thread
@@ -17,13 +21,13 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from evtele.experiments.store import EpisodeKey, EpisodeStore, make_record, task_fingerprint
 
-__all__ = ["RunStats", "run_episodes", "default_jobs"]
+__all__ = ["RunStats", "Computed", "run_episodes", "default_jobs", "compute_job", "store_computed"]
 
 # Threads inside a worker only compete with the other workers for the cores.
 _SINGLE_THREAD_ENV = {
@@ -44,6 +48,7 @@ class RunStats:
     failed: list[tuple[EpisodeKey, str]] = field(default_factory=list)
     wall_s: float = 0.0
     jobs: int = 1
+    where: str = "process(es)"  # what ``jobs`` counts: local processes or Dask workers
 
     @property
     def episodes_per_s(self) -> float:
@@ -60,7 +65,7 @@ def default_jobs() -> int:
 
 @dataclass(frozen=True)
 class _Job:
-    task: object  # evtele.sim.task.Task with the key's thresholds
+    task: object  # evtele.sim.task.Task with the key's thresholds and params
     key: EpisodeKey
     out_dir: str
     fingerprint: str
@@ -68,22 +73,72 @@ class _Job:
     episode_fn: Callable | None = None
 
 
-def _run_job(job: _Job) -> tuple[EpisodeKey, str | None, float]:
-    """Run one episode and store it; returns (key, error text or None, wall time)."""
+@dataclass
+class Computed:
+    """One episode computed away from its store: the record and, if asked, its full log."""
+
+    key: EpisodeKey
+    record: dict | None
+    files: dict[str, bytes] | None  # full log: file name -> contents
+    error: str | None
+    wall_s: float
+
+
+def compute_job(job: _Job, *, keep_files: bool) -> Computed:
+    """Run one episode; its record (and full log if ``job.full``) come back, nothing stored.
+
+    With ``keep_files`` the full log is written to a temporary folder and read
+    back as bytes (a remote worker cannot write into the client's folder).
+    """
+    import tempfile
+
     t0 = time.perf_counter()
     try:
         if job.episode_fn is None:
             from evtele.sim.episode import run_episode as episode_fn
         else:
             episode_fn = job.episode_fn
-        store = EpisodeStore(job.out_dir, job.fingerprint)
-        full_dir = store.full_dir(job.key) if job.full else None
-        res = episode_fn(job.task, job.key.seed, out_dir=full_dir)
-        store.save(make_record(job.key, job.fingerprint, res.arrays, res.summary))
+        files = None
+        if job.full and keep_files:
+            with tempfile.TemporaryDirectory(prefix="evtele-full-") as tmp:
+                res = episode_fn(job.task, job.key.seed, out_dir=tmp)
+                files = {f.name: f.read_bytes() for f in sorted(Path(tmp).iterdir()) if f.is_file()}
+        else:
+            full_dir = EpisodeStore(job.out_dir, job.fingerprint).full_dir(job.key)
+            res = episode_fn(job.task, job.key.seed, out_dir=full_dir if job.full else None)
+        record = make_record(job.key, job.fingerprint, res.arrays, res.summary)
     except Exception as err:  # reported by the parent; the sweep goes on
         tb = traceback.format_exc(limit=6)
-        return job.key, f"{type(err).__name__}: {err}\n{tb}", time.perf_counter() - t0
-    return job.key, None, time.perf_counter() - t0
+        return Computed(job.key, None, None, f"{type(err).__name__}: {err}\n{tb}", _since(t0))
+    return Computed(job.key, record, files, None, _since(t0))
+
+
+def _since(t0: float) -> float:
+    return time.perf_counter() - t0
+
+
+def store_computed(c: Computed, out_dir: str | Path, fingerprint: str) -> None:
+    """Write what :func:`compute_job` returned, atomically: the full log first, then the
+    record (a record that exists means the episode is complete)."""
+    from evtele.sim.episode import atomic_write_bytes
+
+    store = EpisodeStore(out_dir, fingerprint)
+    if c.files:
+        for name, data in c.files.items():
+            atomic_write_bytes(store.full_dir(c.key) / name, data)
+    if c.record is not None:
+        store.save(c.record)
+
+
+def _run_job(job: _Job) -> tuple[EpisodeKey, str | None, float]:
+    """Run one episode and store it; returns (key, error text or None, wall time)."""
+    c = compute_job(job, keep_files=False)
+    if c.error is None:
+        try:
+            store_computed(c, job.out_dir, job.fingerprint)
+        except Exception as err:
+            return job.key, f"{type(err).__name__}: {err}", c.wall_s
+    return c.key, c.error, c.wall_s
 
 
 def _watch_parent(parent_pid: int) -> None:
@@ -112,6 +167,8 @@ def run_episodes(
     desc: str = "episodes",
     start_method: str = "spawn",
     episode_fn: Callable | None = None,
+    variants: Mapping[tuple, object] | None = None,
+    scheduler: str | None = None,
 ) -> RunStats:
     """Make sure every episode in ``keys`` is stored under ``out_dir/episodes/``.
 
@@ -124,6 +181,11 @@ def run_episodes(
     ``episode_fn(task, seed, out_dir=None) -> EpisodeResult`` replaces
     :func:`evtele.sim.episode.run_episode` (it must be picklable by reference,
     i.e. a module-level function, for ``jobs`` > 1).
+
+    ``variants`` maps a key's ``params`` to the task its episodes run (the base
+    task with those task keys set, see :func:`evtele.experiments.sweep.variant_task`);
+    without it every key must have no params. ``scheduler`` (``"local:N"`` or a
+    Dask scheduler's address) runs the episodes on Dask instead of local processes.
     """
     from tqdm import tqdm
 
@@ -131,23 +193,37 @@ def run_episodes(
     store = EpisodeStore(out_dir, fp)
     # seed-major order: an interrupted sweep has its first seeds at every point,
     # and the ETA averages over all kinds of episodes from the start
-    keys = sorted(set(keys), key=lambda k: (k.seed, k.delta_est, k.delta_ctrl))
+    keys = sorted(set(keys), key=lambda k: (k.seed, k.sort_key()))
     full = set(full_keys)
+    variants = dict(variants) if variants is not None else {(): task}
+    for k in keys:
+        if k.params not in variants:
+            from evtele.errors import ConfigError
+
+            raise ConfigError(f"episode {k.stem}: no task for its params {dict(k.params)}")
     store.check_compatible(keys)
     todo = [k for k in keys if not store.is_done(k, full=k in full)]
-    jobs = default_jobs() if jobs <= 0 else jobs
-    jobs = max(1, min(jobs, len(todo))) if todo else 1
-    stats = RunStats(total=len(keys), skipped=len(keys) - len(todo), jobs=jobs)
+    cluster = None
+    if scheduler is not None:
+        from evtele.experiments.cluster import DaskRunner
+
+        cluster = DaskRunner(scheduler, jobs=jobs)
+        jobs, where = cluster.n_workers_hint, "Dask worker(s)"
+    else:
+        jobs = default_jobs() if jobs <= 0 else jobs
+        jobs = max(1, min(jobs, len(todo))) if todo else 1
+        where = "process(es)"
+    stats = RunStats(total=len(keys), skipped=len(keys) - len(todo), jobs=jobs, where=where)
     print(
         f"evtele: {desc}: {stats.total} episodes, {stats.skipped} already done (skipped), "
-        f"running {len(todo)} on {jobs} process{'es' if jobs > 1 else ''}",
+        f"running {len(todo)} on {jobs} {where}",
         file=sys.stderr,
     )
     if not todo:
         return stats
     work = [
         _Job(
-            replace(task, delta_est=k.delta_est, delta_ctrl=k.delta_ctrl),
+            replace(variants[k.params], delta_est=k.delta_est, delta_ctrl=k.delta_ctrl),
             k,
             str(out_dir),
             fp,
@@ -161,7 +237,9 @@ def run_episodes(
     )
     t0 = time.perf_counter()
     try:
-        if jobs == 1:
+        if cluster is not None:
+            stats.jobs = cluster.run(work, stats, bar, _count)
+        elif jobs == 1:
             for job in work:
                 _count(stats, _run_job(job), bar)
         else:

@@ -1,15 +1,17 @@
 """One small JSON file per finished episode: what makes a sweep resumable.
 
 An episode of a sweep is identified by its :class:`EpisodeKey` -- the two
-thresholds and the seed -- on top of a fixed task. Its record
+thresholds, the seed and any other task keys the sweep varies (``params``,
+dotted task-file keys such as ``noise.measurement_std``) -- on top of a fixed
+task. Its record
 (``DIR/episodes/<key>.json``) holds the episode's ``summary`` plus the trigger
 instants that Fig. 6 needs (the steps where gamma_est = 1, the decision steps
 and gamma_ctrl at each), and is written atomically, so a file that exists is
 complete: a sweep that is killed half-way leaves only whole records behind,
 and a rerun skips exactly those.
 
-The task (without the two thresholds) is fingerprinted; a record of another
-task configuration in the same folder is refused rather than mixed in.
+The base task (without the two thresholds) is fingerprinted; a record of
+another task configuration in the same folder is refused rather than mixed in.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -42,23 +44,78 @@ _NOT_FINGERPRINTED = ("delta_est", "delta_ctrl", "source", "description")
 _REQUIRED = object()
 
 
-@dataclass(frozen=True, order=True)
+def _frozen(v: Any) -> Any:
+    """A task-file value in hashable form (TOML arrays -> tuples)."""
+    if isinstance(v, list | tuple):
+        return tuple(_frozen(x) for x in v)
+    if isinstance(v, dict):
+        return tuple(sorted((str(k), _frozen(x)) for k, x in v.items()))
+    return v
+
+
+def _order(v: Any) -> tuple:
+    """Sort key of a value: numbers in numeric order, then strings, then the rest."""
+    if isinstance(v, bool):
+        return (1, str(v))
+    if isinstance(v, int | float):
+        return (0, float(v))
+    if isinstance(v, str):
+        return (1, v)
+    return (2, json.dumps(v, default=str))
+
+
+@dataclass(frozen=True)
 class EpisodeKey:
-    """One episode of a sweep: thresholds (12), (16) and the seed of its generator."""
+    """One episode of a sweep: thresholds (12), (16), the seed of its generator and
+    the other task keys the sweep sets (``params``: sorted ``(dotted key, value)`` pairs).
+    """
 
     delta_est: float
     delta_ctrl: float
     seed: int
+    params: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "delta_est", float(self.delta_est))
         object.__setattr__(self, "delta_ctrl", float(self.delta_ctrl))
         object.__setattr__(self, "seed", int(self.seed))
+        items = self.params.items() if isinstance(self.params, Mapping) else self.params
+        object.__setattr__(self, "params", tuple(sorted((str(k), _frozen(v)) for k, v in items)))
+
+    def sort_key(self) -> tuple:
+        """Grid order: params, then thresholds, then seed."""
+        return (
+            tuple((k, _order(v)) for k, v in self.params),
+            self.delta_est,
+            self.delta_ctrl,
+            self.seed,
+        )
+
+    def __lt__(self, other: EpisodeKey) -> bool:
+        return self.sort_key() < other.sort_key()
 
     @property
     def stem(self) -> str:
-        """File name without suffix; ``repr`` of a float round-trips exactly."""
-        return f"de{self.delta_est!r}_dc{self.delta_ctrl!r}_s{self.seed:05d}"
+        """File name without suffix; ``repr`` of a float round-trips exactly.
+
+        Keys with ``params`` add a hash of them (the record holds them in full).
+        """
+        base = f"de{self.delta_est!r}_dc{self.delta_ctrl!r}_s{self.seed:05d}"
+        if not self.params:
+            return base
+        text = json.dumps([list(p) for p in self.params], sort_keys=True, default=str)
+        return f"{base}_p{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON form; ``params`` only when there are some (older records have none)."""
+        d: dict[str, Any] = {
+            "delta_est": self.delta_est,
+            "delta_ctrl": self.delta_ctrl,
+            "seed": self.seed,
+        }
+        if self.params:
+            d["params"] = {k: _plain(v) for k, v in self.params}
+        return d
 
 
 def task_fingerprint(task) -> str:
@@ -105,7 +162,7 @@ def make_record(key: EpisodeKey, fingerprint: str, arrays: dict, summary: dict) 
     """The stored form of one episode (JSON-ready)."""
     return {
         "format": RECORD_FORMAT,
-        "key": asdict(key),
+        "key": key.as_dict(),
         "task_fingerprint": fingerprint,
         "n_steps": int(len(arrays["gamma_est"])),
         "ts_s": float(arrays["ts_s"]),

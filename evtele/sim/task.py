@@ -17,6 +17,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,16 @@ from evtele.errors import ConfigError, EvteleError
 from evtele.robot import SHIPPED_ROBOTS_DIR, RobotModel, load_robot
 from evtele.transport.link import LinkSettings
 
-__all__ = ["Task", "NoiseWindow", "load_task", "default_task", "find_tasks", "SCHEMA"]
+__all__ = [
+    "Task",
+    "NoiseWindow",
+    "load_task",
+    "override_raw",
+    "task_keys",
+    "default_task",
+    "find_tasks",
+    "SCHEMA",
+]
 
 
 @dataclass(frozen=True)
@@ -319,8 +329,36 @@ def _resolve_robot(model: str, base: Path | None) -> str:
     return model
 
 
-def load_task(path: str | Path) -> Task:
-    """Read and validate a task file; errors name the file and the key."""
+def override_raw(raw: dict, overrides: Mapping[str, Any], src: str) -> dict:
+    """``raw`` (a parsed task file) with dotted keys (``"noise.measurement_std"``) set.
+
+    Only keys of :data:`SCHEMA` are accepted; the values are then checked by
+    :func:`load_task` exactly as if the file held them.
+    """
+    out = {sec: dict(t) if isinstance(t, dict) else t for sec, t in raw.items()}
+    for dotted, value in overrides.items():
+        sec, _, key = dotted.partition(".")
+        if sec not in SCHEMA or not key:
+            hint = _suggest(dotted, task_keys())
+            raise _err(src, dotted, "unknown task key; use section.key" + hint)
+        if key not in SCHEMA[sec]:
+            raise _err(src, dotted, "unknown task key" + _suggest(dotted, task_keys()))
+        table = out.setdefault(sec, {})
+        if isinstance(table, dict):
+            table[key] = value
+    return out
+
+
+def task_keys() -> list[str]:
+    """Every task-file key in dotted form, ``section.key``."""
+    return [f"{sec}.{k}" for sec, ks in SCHEMA.items() for k in ks]
+
+
+def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Task:
+    """Read and validate a task file; errors name the file and the key.
+
+    ``overrides`` replaces values of the file by dotted key (see :func:`override_raw`).
+    """
     p = Path(path)
     src = str(p)
     if not p.is_file():
@@ -331,6 +369,8 @@ def load_task(path: str | Path) -> Task:
         raw = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"task {src}: not valid TOML ({err}); fix the syntax") from err
+    if overrides:
+        raw = override_raw(raw, overrides, src)
     v = _parse(raw, src)
     robot_name = _resolve_robot(v["robot.model"], p.parent)
     if not (v["robot.ts_s"] > 0) or not math.isfinite(v["robot.ts_s"]):
