@@ -1,76 +1,132 @@
 #!/usr/bin/env python3
-"""Wall time of one paper episode (Sec. IV: two-link arm, 20 s, delta_est = 10,
-delta_ctrl = 1e-6), in-process, memory transport.
+"""Start-up and loop time of the paper episode (Sec. IV: two-link arm, 20 s,
+delta_est = 10, delta_ctrl = 1e-6), against a reference workload in the same run.
 
-Also times a fixed Pinocchio reference workload in the same run (2000 ABA
-derivative calls on the arm) so that numbers from different machines can be
-compared as a ratio. Last line: one JSON object.
+Figures (best of ``--runs``, since load only ever adds time):
 
-    python tools/bench_episode.py [--runs 3] [--duration 20]
+- ``cold_run_s``: wall time of a fresh ``python -m evtele.cli run`` (the paper
+  task), numba cache on disk;
+- ``cold_loop_s``: that run's episode loop (its summary's ``wall_time_s``);
+- ``bare_import_s``: wall time of a fresh ``python -c "import pinocchio, numpy"``;
+- ``startup_overhead_s`` = ``cold_run_s - cold_loop_s - bare_import_s``: what
+  evtele adds to start a run (target <= 0.3 s);
+- ``warm_episode_s``: one episode's loop in a warm process;
+- ``reference_s``: 200,000 calls of ``pinocchio.aba`` on the arm;
+- ``episode_to_reference_ratio`` = ``warm_episode_s / reference_s`` (target:
+  a loop of 0.5 s where the reference takes 0.17 s, i.e. <= 2.94; goal 1.47).
+
+The children run without ``PYTHONDONTWRITEBYTECODE``, so that evtele's own
+modules load from ``.pyc`` files as on an installed system (an editable
+install in a shell with that variable set would compile every evtele module
+at every start, about 0.15 s). Last line: one JSON object.
+
+    python tools/bench_episode.py [--runs 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
+import os
+import re
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pinocchio as pin
 
-from evtele.robot import SHIPPED_ROBOTS_DIR, load_robot
-from evtele.sim.episode import run_episode
-from evtele.sim.task import load_task
+REFERENCE_CALLS = 200_000
+#: The issue's targets: start-up <= 0.3 s; loop <= 0.5 s where the reference is 0.17 s.
+TARGET_STARTUP_S = 0.3
+TARGET_RATIO = 0.5 / 0.17
 
 
-def reference_workload_s() -> float:
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("NUMBA_NUM_THREADS", "1")
+    return env
+
+
+def _wall(argv: list[str]) -> tuple[float, str]:
+    t = time.perf_counter()
+    out = subprocess.run(argv, capture_output=True, text=True, env=_env())
+    wall = time.perf_counter() - t
+    if out.returncode not in (0, 1):
+        raise SystemExit(f"bench_episode: {' '.join(argv)} failed: {out.stderr[-2000:]}")
+    return wall, out.stdout
+
+
+def reference_s(repeats: int = 3) -> float:
+    """Best time of 200,000 ``pinocchio.aba`` calls on the two-link arm."""
+    from evtele.robot import load_robot
+
     r = load_robot("two_link_arm")
     m, d = r.model, r.model.createData()
-    q, v, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    q, v, tau = np.array([0.3, 2.0]), np.array([0.1, -0.2]), np.array([0.5, 0.1])
     best = float("inf")
-    for _ in range(5):
+    for _ in range(repeats):
         t = time.perf_counter()
-        for _ in range(2000):
-            pin.computeABADerivatives(m, d, q, v, tau)
+        for _ in range(REFERENCE_CALLS):
+            pin.aba(m, d, q, v, tau)
         best = min(best, time.perf_counter() - t)
     return best
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--duration", type=float, default=None)
     args = ap.parse_args()
-    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml").with_overrides(
-        duration_s=args.duration
-    )
-    # warm-up: numba compile cache, imports
-    run_episode(task.with_overrides(duration_s=2.0), seed=999)
-    times, iters = [], []
+    py = sys.executable
+    _wall([py, "-m", "evtele.cli", "run", "--duration", "0.05"])  # writes .pyc, numba cache
+    bare, cold, loops = [], [], []
+    for _ in range(args.runs):
+        bare.append(_wall([py, "-c", "import pinocchio, numpy"])[0])
+        wall, text = _wall([py, "-m", "evtele.cli", "run"])
+        m = re.search(r"wall time\s+([0-9.]+) s", text)
+        if m is None:
+            raise SystemExit(f"bench_episode: no wall time in the run's summary:\n{text}")
+        cold.append(wall)
+        loops.append(float(m.group(1)))
+        print(f"fresh run: {wall:.3f} s wall, loop {loops[-1]:.3f} s; bare import {bare[-1]:.3f} s")
+    i = int(np.argmin(np.asarray(cold) - np.asarray(loops)))
+    overhead = cold[i] - loops[i] - min(bare)
+
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import load_task
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+    run_episode(task.with_overrides(duration_s=2.0), seed=999)  # warm-up
+    warm = []
     for seed in range(args.runs):
-        t = time.perf_counter()
         res = run_episode(task, seed=seed)
-        times.append(time.perf_counter() - t)
-        iters.append(res.summary["ilqg_iterations_total"])
-        s = res.summary
-        print(
-            f"seed {seed}: {times[-1]:.3f} s  n_est={s['n_est']} n_ctrl={s['n_ctrl']} "
-            f"iLQG iterations={iters[-1]} final_error={s['final_error']:.3g}"
-        )
-    ref = reference_workload_s()
+        warm.append(res.summary["wall_time_s"])
+        print(f"warm episode seed {seed}: loop {warm[-1]:.3f} s")
+    ref = reference_s()
+    ratio = min(warm) / ref
+    print(
+        f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s "
+        f"(target <= {TARGET_STARTUP_S}); warm loop {min(warm):.3f} s; reference "
+        f"({REFERENCE_CALLS} aba calls) {ref:.3f} s; ratio {ratio:.2f} "
+        f"(target <= {TARGET_RATIO:.2f})"
+    )
     out = {
-        "episode_wall_s_mean": statistics.mean(times),
-        "episode_wall_s_min": min(times),
-        "episode_wall_s_max": max(times),
+        "cold_run_s": cold[i],
+        "cold_loop_s": loops[i],
+        "bare_import_s": min(bare),
+        "startup_overhead_s": overhead,
+        "warm_episode_s": min(warm),
+        "reference_s": ref,
+        "episode_to_reference_ratio": ratio,
+        "target_startup_overhead_s": TARGET_STARTUP_S,
+        "target_episode_to_reference_ratio": TARGET_RATIO,
         "runs": args.runs,
         "steps": task.n_steps,
-        "ilqg_iterations_mean": statistics.mean(iters),
-        "reference_2000_aba_derivatives_s": ref,
-        "episode_over_reference": statistics.mean(times) / ref,
+        "load_average_1min": os.getloadavg()[0],
     }
-    mean, best = out["episode_wall_s_mean"], out["episode_wall_s_min"]
-    print(f"episode wall time: mean {mean:.3f} s, min {best:.3f} s")
     print(json.dumps(out))
 
 

@@ -1,114 +1,169 @@
 #!/usr/bin/env python3
-"""Sweep throughput: episodes per second on 1 core and on all cores.
+"""Sweep throughput: the local process pool against Dask (``--scheduler local:2``).
 
 Runs the same episodes (the paper's task, delta_est = 10, delta_ctrl = 1e-6,
-seeds 0..N-1) through :func:`evtele.experiments.runner.run_episodes` first with
-one process (in-process, as ``--jobs 1``), then with every core (worker
-processes, as ``--jobs 0``), each into a fresh temporary folder, and checks
-that both gave the same records. ``--start-methods spawn,forkserver`` times
-the pool with each start method.
+seeds 0..N-1) through :func:`evtele.experiments.runner.run_episodes` with the
+local pool (``--jobs 2``, spawn) and then on a Dask LocalCluster of two
+workers (127.0.0.1), each into a fresh temporary folder, and checks that both
+gave the same records (all but the measured wall time). Reports per way:
+episodes/s (start-up included), CPU s per episode (this process and its
+reaped children, start-up included), and the ratio Dask / pool (target
+>= 0.9).
 
-CPU seconds per episode (this process plus its workers, start-up included)
-and the load average at the start are reported too: on a shared machine the
-wall-clock speed-up means something only when nothing else runs. Last line:
-one JSON object.
+It also measures a sweep worker's start-up: the CPU seconds a fresh spawned
+worker spends until it has run a one-step episode (interpreter, imports,
+numba cache loading), the same in a fresh Dask worker (which has imported
+distributed before), and the bare interpreter with ``import pinocchio, numpy``
+for scale. Last line: one JSON object.
 
-    python tools/bench_sweep.py [--episodes 8] [--duration 20] [--start-methods spawn]
+    python tools/bench_sweep.py [--episodes 12] [--duration 20] [--workers 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
+import re
 import resource
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 from evtele.experiments.reproduce import paper_task, short_horizon
-from evtele.experiments.runner import default_jobs, run_episodes
-from evtele.experiments.store import EpisodeKey, EpisodeStore, task_fingerprint
+from evtele.experiments.runner import _SINGLE_THREAD_ENV, run_episodes
+from evtele.experiments.store import EpisodeKey
 
 
 def _cpu_s() -> float:
-    """CPU seconds of this process and of its reaped children (the pool's workers)."""
+    """CPU seconds of this process and of its reaped children (the workers)."""
     me = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _timed(task, keys, jobs: int, start_method: str = "spawn") -> tuple[float, float, dict]:
-    """(wall s, CPU s, what identifies each record) of running ``keys`` afresh."""
+def _records(d: str) -> dict[str, bytes]:
+    return {
+        p.name: re.sub(rb'"wall_time_s":[^,}]+', b"", p.read_bytes())
+        for p in sorted((Path(d) / "episodes").glob("*.json"))
+    }
+
+
+def _timed(task, keys, **kw) -> tuple[float, float, dict]:
+    """(wall s, CPU s, records without wall time) of running ``keys`` afresh."""
     with tempfile.TemporaryDirectory(prefix="evtele-bench-") as d:
         t, c = time.perf_counter(), _cpu_s()
-        st = run_episodes(task, keys, d, jobs=jobs, progress=False, start_method=start_method)
+        st = run_episodes(task, keys, d, progress=False, **kw)
         wall, cpu = time.perf_counter() - t, _cpu_s() - c
         if st.failed:
             raise SystemExit(f"bench_sweep: {len(st.failed)} episodes failed: {st.failed[0][1]}")
-        store = EpisodeStore(d, task_fingerprint(task))
-        recs = {k: store.load(k) for k in keys}
-    ident = {
-        k: (r["est_steps"], r["summary"]["P_est"], r["summary"]["final_error"])
-        for k, r in recs.items()
-    }
-    return wall, cpu, ident
+        return wall, cpu, _records(d)
+
+
+def startup_probe() -> float:
+    """In a fresh worker: CPU s until a one-step episode has run (imports, cache loads)."""
+    from evtele.sim.episode import run_episode
+
+    task = paper_task().with_overrides(duration_s=0.01)
+    run_episode(task, 0)
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _bare_import_cpu_s() -> float:
+    code = (
+        "import resource, pinocchio, numpy; r = resource.getrusage(resource.RUSAGE_SELF); "
+        "print(r.ru_utime + r.ru_stime)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout)
+
+
+def _pool_worker_startup_s() -> float:
+    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+    os.environ.update(_SINGLE_THREAD_ENV)
+    try:
+        with mp.get_context("spawn").Pool(1) as pool:
+            return float(pool.apply(startup_probe))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _dask_worker_startup_s() -> tuple[float, float]:
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+    ) as cluster, Client(cluster) as client:  # fmt: skip
+        base = client.run(lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2]))
+        after = client.run(startup_probe)
+    (addr,) = after
+    return float(after[addr]), float(base[addr])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--episodes", type=int, default=8, help="episodes per measurement")
+    ap.add_argument("--episodes", type=int, default=12, help="episodes per measurement")
     ap.add_argument("--duration", type=float, default=None, help="short-horizon variant, s")
-    ap.add_argument("--start-methods", default="spawn", help="comma-separated: spawn,forkserver")
+    ap.add_argument("--workers", type=int, default=2, help="pool processes and Dask workers")
     args = ap.parse_args()
     task = paper_task()
     if args.duration is not None and args.duration != task.duration_s:
         task = short_horizon(task, args.duration)
     keys = [EpisodeKey(10.0, 1e-6, s) for s in range(args.episodes)]
-    n = default_jobs()
-    # warm-up: imports and the numba cache, so that 1 core is not charged for them
-    with tempfile.TemporaryDirectory() as d:
-        run_episodes(task.with_overrides(duration_s=1.0), keys[:1], d, jobs=1, progress=False)
-
+    n = args.workers
     load0 = os.getloadavg()[0]
-    wall1, cpu1, rec1 = _timed(task, keys, 1)
-    print(
-        f"1 process : {args.episodes} episodes in {wall1:.1f} s = "
-        f"{args.episodes / wall1:.3f} episodes/s ({cpu1 / args.episodes:.2f} CPU s/episode)"
-    )
-    out = {
+    out: dict = {
         "episodes": args.episodes,
         "steps_per_episode": task.n_steps,
-        "duration_s": task.duration_s,
-        "cores": n,
+        "workers": n,
         "load_average_1min_at_start": load0,
-        "wall_1_core_s": wall1,
-        "episodes_per_s_1_core": args.episodes / wall1,
-        "cpu_s_per_episode_1_core": cpu1 / args.episodes,
     }
-    for sm in [s.strip() for s in args.start_methods.split(",") if s.strip()]:
-        walln, cpun, recn = _timed(task, keys, n, sm)
-        same = recn == rec1
-        # forkserver's workers are the fork server's children, not ours: no rusage
-        cpu_ep = cpun / args.episodes if sm != "forkserver" else None
-        cpu_txt = f"{cpu_ep:.2f} CPU s/episode with start-up" if cpu_ep else "CPU time n/a"
-        print(
-            f"{n} processes ({sm}): {args.episodes} episodes in {walln:.1f} s = "
-            f"{args.episodes / walln:.3f} episodes/s ({cpu_txt}), "
-            f"speed-up {wall1 / walln:.2f}x, same records: {same}"
-        )
-        out[f"wall_{n}_cores_{sm}_s"] = walln
-        out[f"episodes_per_s_{n}_cores_{sm}"] = args.episodes / walln
-        out[f"cpu_s_per_episode_{n}_cores_{sm}"] = cpu_ep
-        out[f"speedup_{sm}"] = wall1 / walln
-        out[f"same_records_{sm}"] = same
-    first = next(k for k in out if k.startswith("episodes_per_s_") and "cores_" in k)
-    out["episodes_per_s_all_cores"] = out[first]
-    if task.duration_s == paper_task().duration_s:  # the 50-run reproduction: 700 episodes
-        out["full_reproduction_estimate_min"] = 700 / out["episodes_per_s_all_cores"] / 60
-        print(
-            "estimated full reproduction (700 episodes): "
-            f"{out['full_reproduction_estimate_min']:.1f} min"
-        )
+    wall_p, cpu_p, rec_p = _timed(task, keys, jobs=n)
+    print(
+        f"local pool ({n} processes): {args.episodes} episodes in {wall_p:.1f} s = "
+        f"{args.episodes / wall_p:.3f} episodes/s, {cpu_p / args.episodes:.2f} CPU s/episode"
+    )
+    wall_d, cpu_d, rec_d = _timed(task, keys, scheduler=f"local:{n}")
+    same = rec_p == rec_d
+    print(
+        f"Dask local:{n}: {args.episodes} episodes in {wall_d:.1f} s = "
+        f"{args.episodes / wall_d:.3f} episodes/s, {cpu_d / args.episodes:.2f} CPU s/episode; "
+        f"same records: {same}"
+    )
+    ratio = wall_p / wall_d
+    print(f"episodes/s Dask / pool: {ratio:.3f} (target >= 0.9)")
+    bare = _bare_import_cpu_s()
+    pool_start = _pool_worker_startup_s()
+    dask_start, dask_base = _dask_worker_startup_s()
+    print(
+        f"worker start-up (CPU s until a one-step episode has run): pool {pool_start:.2f}, "
+        f"Dask {dask_start - dask_base:.2f} beyond its own {dask_base:.2f} s; "
+        f"bare 'import pinocchio, numpy': {bare:.2f} (target <= 1 CPU s)"
+    )
+    out.update(
+        {
+            "pool_wall_s": wall_p,
+            "pool_episodes_per_s": args.episodes / wall_p,
+            "pool_cpu_s_per_episode": cpu_p / args.episodes,
+            "dask_wall_s": wall_d,
+            "dask_episodes_per_s": args.episodes / wall_d,
+            "dask_cpu_s_per_episode": cpu_d / args.episodes,
+            "dask_to_pool_episodes_per_s_ratio": ratio,
+            "same_records": same,
+            "pool_worker_startup_cpu_s": pool_start,
+            "dask_worker_startup_cpu_s": dask_start - dask_base,
+            "dask_worker_own_startup_cpu_s": dask_base,
+            "bare_import_pinocchio_numpy_cpu_s": bare,
+        }
+    )
     print(json.dumps(out))
 
 

@@ -134,9 +134,17 @@ def batch_size(n_episodes: int, n_workers: int) -> int:
 class DaskRunner:
     """Runs the jobs of :func:`~evtele.experiments.runner.run_episodes` on Dask."""
 
-    def __init__(self, scheduler: str, *, jobs: int = 0, wait_s: float = 60.0) -> None:
+    def __init__(
+        self,
+        scheduler: str,
+        *,
+        jobs: int = 0,
+        wait_s: float = 60.0,
+        expected: dict[str, str] | None = None,
+    ) -> None:
         self.kind, self.target = parse_scheduler(scheduler)
         self.wait_s = wait_s
+        self.expected = expected  # the identity workers must have; None: this process's
         try:
             import distributed  # noqa: F401
         except ImportError as err:  # a dependency, but say so clearly if it is missing
@@ -188,7 +196,7 @@ class DaskRunner:
 
         from evtele.experiments.runner import store_computed
 
-        expected = dict(worker_identity())
+        expected = dict(self.expected or worker_identity())
         cluster, client = self._open()
         futures: list[Any] = []
         try:
