@@ -25,6 +25,8 @@ from numba import njit
 __all__ = [
     "cholesky_lower",
     "euler_step_jacobians",
+    "euler_step_with_jacobians",
+    "symmetrize",
     "forward_substitution",
     "joseph_update_kernel",
     "kl_gaussian_kernel",
@@ -202,3 +204,28 @@ def joseph_update_kernel(mean, P, innov, H, R, mean_out, P_out) -> bool:
         for j in range(n):
             P_out[i, j] = 0.5 * (M[i, j] + M[j, i])
     return True
+
+
+@njit(cache=True)
+def symmetrize(S, out) -> None:
+    """``out = (S + S') * 0.5`` element by element: exactly symmetric, and the same
+    numbers as numpy's ``(S + S.T) * 0.5`` (one addition, one multiplication each)."""
+    n = S.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = (S[i, j] + S[j, i]) * 0.5
+
+
+@njit(cache=True)
+def euler_step_with_jacobians(dt, q, v, ddq, da_dq, da_dv, minv, x_next, Fx, Fu) -> None:
+    """Semi-implicit Euler ``v+ = v + dt a``, ``q+ = q + dt v+`` into ``x_next [nx]``
+    (``nq == nv``), and its Jacobians as :func:`euler_step_jacobians`.
+
+    The same operations in the same order as numpy's ``a * dt + v``, ``v+ * dt + q``.
+    """
+    nv = v.shape[0]
+    for i in range(nv):
+        x_next[nv + i] = ddq[i] * dt + v[i]
+    for i in range(nv):
+        x_next[i] = x_next[nv + i] * dt + q[i]
+    euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu)

@@ -47,7 +47,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
-from evtele._linalg import euler_step_jacobians
+from evtele._linalg import euler_step_jacobians, euler_step_with_jacobians
 from evtele.errors import DimensionError, RobotLoadError, UnsupportedRobotError
 
 __all__ = [
@@ -247,14 +247,20 @@ class RobotModel:
         nq, nv, dt = self.nq, self.nv, self.ts_s
         if self.integrator == "euler":
             q, v = x[:nq], x[nq:]
-            da_dq, da_dv, minv = pin.computeABADerivatives(self.model, self.data, q, v, u)
-            x_next = np.empty(self.nx)
-            np.multiply(self.data.ddq, dt, out=x_next[nq:])
+            data = self.data
+            da_dq, da_dv, minv = pin.computeABADerivatives(self.model, data, q, v, u)
+            nx = nq + nv
+            x_next = np.empty(nx)
+            Fx = np.empty((nx, nx))
+            Fu = np.empty((nx, nv))
+            if nq == nv and x.dtype == np.float64:
+                # one compiled call for the step and its Jacobians (the same arithmetic)
+                euler_step_with_jacobians(dt, q, v, data.ddq, da_dq, da_dv, minv, x_next, Fx, Fu)
+                return x_next, Fx, Fu
+            np.multiply(data.ddq, dt, out=x_next[nq:])
             x_next[nq:] += v
             np.multiply(x_next[nq:], dt, out=x_next[:nq])
             x_next[:nq] += q
-            Fx = np.empty((self.nx, self.nx))
-            Fu = np.empty((self.nx, nv))
             euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu)
             return x_next, Fx, Fu
         eye = np.eye(self.nx)
