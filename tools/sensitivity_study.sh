@@ -24,3 +24,9 @@ sweep kl_order --param triggers.divergence --values kl_reversed
 sweep float_format --param wire.float_format --values float64
 sweep replan --param control.replan_period_s --values 0.5,2.0
 sweep integrator --param robot.integrator --values rk4
+# what "increased by a factor 50" scales: the STD (the task file) or the variance (STD x sqrt 50)
+sweep noise_scale --param noise.windows \
+  --values '[{start_s = 6.0, end_s = 12.0, scale = 7.0710678, robot_knows = true}]'
+# the two choices that move the numbers, together
+sweep kl_reversed_x_measurement --param triggers.divergence --values kl_reversed \
+  --param noise.measurement_std --values 0.005,0.0075
