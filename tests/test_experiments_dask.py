@@ -135,3 +135,23 @@ def test_workers_with_other_code_are_refused(tmp_path, task):
     with pytest.raises(WorkerMismatch, match="another evtele"):
         DaskRunner("local:1", expected=other).run([job], stats, None, lambda *a: None)
     assert not (tmp_path / "episodes").exists()
+
+
+def test_a_full_log_computed_away_is_stored_as_the_local_pool_stores_it(tmp_path, task):
+    """reproduce's Fig. 5 run: a Dask worker sends episode.npz back; the client writes it."""
+    from test_experiments import fake_episode
+
+    from evtele.experiments.runner import _run_job, compute_job, store_computed
+
+    key, fp = EpisodeKey(10.0, 1e-6, 0), task_fingerprint(task)
+    here = _Job(task, key, str(tmp_path / "pool"), fp, True, fake_episode)
+    away = _Job(task, key, str(tmp_path / "dask"), fp, True, fake_episode)
+    assert _run_job(here)[1] is None
+    c = compute_job(away, keep_files=True)
+    assert c.error is None and set(c.files) == {"episode.npz", "summary.json"}
+    assert not (tmp_path / "dask").exists()  # nothing written where the worker runs
+    store_computed(c, away.out_dir, fp)
+    for rel in ("episodes/de10.0_dc1e-06_s00000.json",
+                "episodes/de10.0_dc1e-06_s00000.full/episode.npz",
+                "episodes/de10.0_dc1e-06_s00000.full/summary.json"):  # fmt: skip
+        assert (tmp_path / "pool" / rel).read_bytes() == (tmp_path / "dask" / rel).read_bytes()

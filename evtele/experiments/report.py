@@ -4,8 +4,9 @@ Each row of the table is one statement of the paper's Sec. IV, the measured
 number, and PASS or DIFFERS by a criterion stated in the row. The criteria for
 the two numbers the paper gives (R_est = 0.19, P_est = 0.65 at delta_est = 2)
 allow 25 % or three standard errors, whichever is larger: the paper states
-them to two digits and leaves the arm's centres of mass, the axes of its
-inertias and its friction unstated (see the report's notes).
+them to two digits and leaves choices unstated that move them (the
+measurement noise and the KL argument order most; see the sensitivity study
+in docs/REPRODUCTION.md and the report's notes).
 """
 
 from __future__ import annotations

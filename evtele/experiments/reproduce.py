@@ -382,10 +382,12 @@ _NOTES = (
     "R and P are the paper's Sec. IV-D metrics: R = messages / opportunities, P = mean over "
     "runs of the time-average of d_est (per step) or d_ctrl (per decision); ± is one standard "
     "error over the runs.",
-    "The paper states neither the arm's centres of mass nor the axes of I1, I2, nor any "
-    "friction; the model assumes the centre of mass at mid-link, I1, I2 about it, and no "
-    "friction (README, robot model). Trigger rates depend on these through the dynamics the "
-    "predictor propagates, so the paper's two numbers are compared with a tolerance.",
+    "The paper leaves several choices unstated (README, robot model). A sensitivity study at "
+    "delta_est = 2 (docs/REPRODUCTION.md, 20 runs per variant) found that the initial "
+    "covariance, the centres of mass, the float format and the replanning period move R_est "
+    "by at most 0.002, while the measurement noise and the argument order of the KL "
+    "divergence move R_est and P_est far more; the paper's two numbers are compared with a "
+    "tolerance.",
     "The first control decision always sends (the robot has no policy yet); the Fig. 6 "
     "control pattern is measured on the later decisions.",
 )
