@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -31,7 +32,6 @@ from evtele.sim.task import load_task
 pytest.importorskip("distributed")
 
 PAPER = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
-KILL_MARKER = "EVTELE_TEST_KILL_MARKER"
 
 
 @pytest.fixture(scope="module")
@@ -39,15 +39,24 @@ def task():
     return short_horizon(load_task(PAPER), 1.0)
 
 
-def killing_episode(task, seed, out_dir=None):
-    """The real episode, except that the first time seed 1 comes up its worker dies."""
-    from evtele.sim.episode import run_episode
+@dataclass(frozen=True)
+class KillingEpisode:
+    """The real episode, except that the first time seed 1 comes up its worker dies.
 
-    marker = Path(os.environ[KILL_MARKER])
-    if seed == 1 and not marker.exists():
-        marker.write_text(str(os.getpid()))
-        os._exit(17)  # the worker process dies without a word, as if its machine went away
-    return run_episode(task, seed, out_dir=out_dir)
+    ``marker`` (created then) makes it happen once; the object is what the
+    workers get, since they are forked from a server started before the test.
+    """
+
+    marker: str
+
+    def __call__(self, task, seed, out_dir=None):
+        from evtele.sim.episode import run_episode
+
+        marker = Path(self.marker)
+        if seed == 1 and not marker.exists():
+            marker.write_text(str(os.getpid()))
+            os._exit(17)  # the worker dies without a word, as if its machine went away
+        return run_episode(task, seed, out_dir=out_dir)
 
 
 def _without_wall_time(path: Path) -> bytes:
@@ -110,13 +119,11 @@ def test_local_cluster_binds_localhost_only():
         cluster.close()
 
 
-def test_a_worker_killed_mid_sweep_costs_only_its_episodes(tmp_path, task, monkeypatch):
+def test_a_worker_killed_mid_sweep_costs_only_its_episodes(tmp_path, task):
     marker = tmp_path / "killed"
-    monkeypatch.setenv(KILL_MARKER, str(marker))  # the spawned workers inherit it
+    kill = KillingEpisode(str(marker))
     kw = dict(param="delta_est", values=[2.0, 10.0], runs=3, progress=False)
-    res = run_sweep(
-        task, out_dir=tmp_path / "dask", scheduler="local:2", episode_fn=killing_episode, **kw
-    )
+    res = run_sweep(task, out_dir=tmp_path / "dask", scheduler="local:2", episode_fn=kill, **kw)
     assert marker.exists(), "no worker was killed"
     assert (res.stats.ran, res.stats.failed) == (6, [])
     assert all(a["n_runs"] == 3 and a["n_failed"] == 0 for a in res.aggregated.values())

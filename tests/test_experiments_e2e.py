@@ -29,11 +29,13 @@ def _records(out: Path) -> dict[Path, int]:
 
 
 def _children(pid: int) -> list[int]:
+    """Every descendant of ``pid``: the workers are the fork server's children."""
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
     except OSError:
         return []
-    return [int(c) for c in text.split()]
+    kids = [int(c) for c in text.split()]
+    return kids + [g for c in kids for g in _children(c)]
 
 
 def _alive(pid: int) -> bool:
@@ -104,6 +106,7 @@ def test_a_killed_sweep_resumes_without_redoing_finished_episodes(tmp_path):
     proc = _start_sweep(out)
     _wait_for_records(proc, out, n1 + 1)
     workers = [w for w in _children(proc.pid) if w]
+    assert len(workers) >= 3, workers  # the fork server and its two workers at least
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     t_end = time.monotonic() + 20

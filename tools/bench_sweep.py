@@ -3,18 +3,20 @@
 
 Runs the same episodes (the paper's task, delta_est = 10, delta_ctrl = 1e-6,
 seeds 0..N-1) through :func:`evtele.experiments.runner.run_episodes` with the
-local pool (``--jobs 2``, spawn) and then on a Dask LocalCluster of two
+local pool (``--jobs 2``, the default fork server) and then on a Dask LocalCluster of two
 workers (127.0.0.1), each into a fresh temporary folder, and checks that both
 gave the same records (all but the measured wall time). Reports per way:
 episodes/s (start-up included), CPU s per episode (this process and its
 reaped children, start-up included), and the ratio Dask / pool (target
 >= 0.9).
 
-It also measures a sweep worker's start-up: the CPU seconds a fresh spawned
-worker spends until it has run a one-step episode (interpreter, imports,
-numba cache loading), the same in a fresh Dask worker (which has imported
-distributed before), and the bare interpreter with ``import pinocchio, numpy``
-for scale. Last line: one JSON object.
+It also measures a sweep worker's start-up: the CPU seconds a new worker
+spends until it has run a one-step episode -- forked from the pool's warm fork
+server (the default; the server's own one-off cost is reported beside it),
+spawned from scratch (interpreter, imports, numba cache loading), and in a
+fresh Dask worker (which has imported distributed before) -- and the bare
+interpreter with ``import pinocchio, numpy`` for scale. Last line: one JSON
+object.
 
     python tools/bench_sweep.py [--episodes 12] [--duration 20] [--workers 2]
 """
@@ -34,15 +36,36 @@ import time
 from pathlib import Path
 
 from evtele.experiments.reproduce import paper_task, short_horizon
-from evtele.experiments.runner import _SINGLE_THREAD_ENV, run_episodes
+from evtele.experiments.runner import _SINGLE_THREAD_ENV, run_episodes, start_fork_server
 from evtele.experiments.store import EpisodeKey
 
 
+def _proc_cpu_s(pid: int, children: bool = True) -> float:
+    """CPU s of process ``pid`` (and of its reaped children) from /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    ticks = int(fields[11]) + int(fields[12])
+    if children:
+        ticks += int(fields[13]) + int(fields[14])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _fork_server_pid() -> int:
+    from multiprocessing import forkserver
+
+    return forkserver._forkserver._forkserver_pid or 0
+
+
 def _cpu_s() -> float:
-    """CPU seconds of this process and of its reaped children (the workers)."""
+    """CPU s of this process, its reaped children and the fork server's reaped children
+    (the pool's and Dask's workers are the fork server's children)."""
     me = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+    pid = _fork_server_pid()
+    server = _proc_cpu_s(pid) if pid else 0.0
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime + server
 
 
 def _records(d: str) -> dict[str, bytes]:
@@ -57,7 +80,9 @@ def _timed(task, keys, **kw) -> tuple[float, float, dict]:
     with tempfile.TemporaryDirectory(prefix="evtele-bench-") as d:
         t, c = time.perf_counter(), _cpu_s()
         st = run_episodes(task, keys, d, progress=False, **kw)
-        wall, cpu = time.perf_counter() - t, _cpu_s() - c
+        wall = time.perf_counter() - t
+        time.sleep(0.5)  # let the fork server reap its workers
+        cpu = _cpu_s() - c
         if st.failed:
             raise SystemExit(f"bench_sweep: {len(st.failed)} episodes failed: {st.failed[0][1]}")
         return wall, cpu, _records(d)
@@ -82,11 +107,20 @@ def _bare_import_cpu_s() -> float:
     return float(out.stdout)
 
 
-def _pool_worker_startup_s() -> float:
+def _forkserver_cpu_s() -> float:
+    """CPU s the fork server itself has used (its start-up and warm-up)."""
+    pid = _fork_server_pid()
+    return _proc_cpu_s(pid, children=False) if pid else float("nan")
+
+
+def _pool_worker_startup_s(method: str) -> float:
     saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
     os.environ.update(_SINGLE_THREAD_ENV)
     try:
-        with mp.get_context("spawn").Pool(1) as pool:
+        ctx = mp.get_context(method)
+        if method == "forkserver":
+            start_fork_server()
+        with ctx.Pool(1) as pool:
             return float(pool.apply(startup_probe))
     finally:
         for k, v in saved.items():
@@ -97,13 +131,20 @@ def _pool_worker_startup_s() -> float:
 
 
 def _dask_worker_startup_s() -> tuple[float, float]:
-    from distributed import Client, LocalCluster
+    """(CPU s until a one-step episode has run, CPU s before) of a worker of the
+    LocalCluster that ``--scheduler local:1`` starts."""
+    from evtele.experiments.cluster import DaskRunner
 
-    with LocalCluster(
-        n_workers=1, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
-    ) as cluster, Client(cluster) as client:  # fmt: skip
+    runner = DaskRunner("local:1")
+    cluster, client = runner._open()
+    try:
         base = client.run(lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2]))
         after = client.run(startup_probe)
+    finally:
+        client.close()
+        cluster.close()
+        if runner._config is not None:
+            runner._config.__exit__(None, None, None)
     (addr,) = after
     return float(after[addr]), float(base[addr])
 
@@ -141,12 +182,16 @@ def main() -> None:
     ratio = wall_p / wall_d
     print(f"episodes/s Dask / pool: {ratio:.3f} (target >= 0.9)")
     bare = _bare_import_cpu_s()
-    pool_start = _pool_worker_startup_s()
+    pool_start = _pool_worker_startup_s("forkserver")
+    server = _forkserver_cpu_s()
+    spawn_start = _pool_worker_startup_s("spawn")
     dask_start, dask_base = _dask_worker_startup_s()
     print(
-        f"worker start-up (CPU s until a one-step episode has run): pool {pool_start:.2f}, "
-        f"Dask {dask_start - dask_base:.2f} beyond its own {dask_base:.2f} s; "
-        f"bare 'import pinocchio, numpy': {bare:.2f} (target <= 1 CPU s)"
+        f"worker start-up (CPU s until a one-step episode has run; target <= 1): pool worker "
+        f"forked from the warm fork server {pool_start:.3f} (the server, once per sweep: "
+        f"{server:.2f}); spawned from scratch {spawn_start:.2f}; Dask worker "
+        f"{dask_start - dask_base:.2f} beyond its own {dask_base:.2f}; bare "
+        f"'import pinocchio, numpy': {bare:.2f}"
     )
     out.update(
         {
@@ -159,6 +204,8 @@ def main() -> None:
             "dask_to_pool_episodes_per_s_ratio": ratio,
             "same_records": same,
             "pool_worker_startup_cpu_s": pool_start,
+            "fork_server_cpu_s": server,
+            "spawned_worker_startup_cpu_s": spawn_start,
             "dask_worker_startup_cpu_s": dask_start - dask_base,
             "dask_worker_own_startup_cpu_s": dask_base,
             "bare_import_pinocchio_numpy_cpu_s": bare,

@@ -1,7 +1,9 @@
 """Episodes of a sweep on Dask distributed: ``--scheduler ADDRESS`` or ``--scheduler local:N``.
 
 - ``local:N`` starts a :class:`distributed.LocalCluster` of N single-threaded
-  worker processes on this machine, bound to 127.0.0.1, without a dashboard;
+  worker processes on this machine, bound to 127.0.0.1, without a dashboard,
+  forked from the same warm fork server as the local pool's workers (see
+  :mod:`evtele.experiments.runner`);
 - ``ADDRESS`` (``tcp://host:8786``) joins an existing scheduler, started for
   example with ``dask scheduler`` and joined by ``dask worker ADDRESS`` on other
   machines, or by dask-jobqueue on a SLURM cluster (docs/CLUSTER.md).
@@ -145,6 +147,7 @@ class DaskRunner:
         self.kind, self.target = parse_scheduler(scheduler)
         self.wait_s = wait_s
         self.expected = expected  # the identity workers must have; None: this process's
+        self._config = None  # the Dask config set while a LocalCluster runs
         try:
             import distributed  # noqa: F401
         except ImportError as err:  # a dependency, but say so clearly if it is missing
@@ -160,6 +163,16 @@ class DaskRunner:
         from distributed import Client, LocalCluster
 
         if self.kind == "local":
+            from evtele.experiments.runner import default_start_method, start_fork_server
+
+            if default_start_method() == "forkserver":
+                # the nannies fork their workers from the warm fork server
+                import dask
+
+                start_fork_server(("distributed",))
+                self._config = dask.config.set(
+                    {"distributed.worker.multiprocessing-method": "forkserver"}
+                )
             cluster = LocalCluster(
                 n_workers=int(self.target),
                 threads_per_worker=1,
@@ -244,4 +257,7 @@ class DaskRunner:
             client.close()
             if cluster is not None:
                 cluster.close()
+            if self._config is not None:
+                self._config.__exit__(None, None, None)
+                self._config = None
             sys.stderr.flush()

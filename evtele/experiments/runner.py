@@ -4,16 +4,22 @@ Three ways to run them, all giving the same records byte for byte: in this
 process (``jobs=1``), on a pool of local worker processes (the default), or on
 Dask distributed (``scheduler=``, see :mod:`evtele.experiments.cluster`).
 
-Workers are started with the ``spawn`` context (Pinocchio, numba and BLAS
-threads are not fork-safe), ignore SIGINT (the parent handles it and
-terminates them), and exit by themselves if the parent dies (a watchdog thread
-notices the re-parenting), so that a sweep killed with SIGKILL leaves no
-orphans computing. Each worker writes its episode's record itself, atomically;
-the parent only counts and shows progress (tqdm on stderr).
+Workers are forked from a fork server (``forkserver``), never from the sweep's
+own process (Pinocchio, numba and BLAS threads there are not fork-safe): a
+fresh process that imports the episode machinery and loads the compiled
+kernels once (:mod:`evtele.experiments._preload`), so that a worker starts
+warm instead of paying about 1 CPU s. ``start_method="spawn"`` starts each
+worker from scratch instead. Workers ignore SIGINT (the parent handles it and
+terminates them), and exit by themselves if their parent dies (a watchdog
+thread notices the re-parenting; the fork server exits when the sweep dies),
+so that a sweep killed with SIGKILL leaves no orphans computing. Each worker
+writes its episode's record itself, atomically; the parent only counts and
+shows progress (tqdm on stderr).
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -165,7 +171,7 @@ def run_episodes(
     full_keys: Sequence[EpisodeKey] = (),
     progress: bool = True,
     desc: str = "episodes",
-    start_method: str = "spawn",
+    start_method: str | None = None,
     episode_fn: Callable | None = None,
     variants: Mapping[tuple, object] | None = None,
     scheduler: str | None = None,
@@ -260,18 +266,44 @@ def _count(stats: RunStats, result: tuple[EpisodeKey, str | None, float], bar) -
     bar.update(1)
 
 
-def _run_pool(work: list[_Job], jobs: int, stats: RunStats, bar, start_method: str) -> None:
-    ctx = mp.get_context(start_method)
+def default_start_method() -> str:
+    """``forkserver`` where the platform has it (Linux, macOS), else ``spawn``."""
+    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
+@contextlib.contextmanager
+def _single_thread_env():
+    """Environment of the processes started inside: one thread each for BLAS and numba."""
     saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
-    os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the workers spawned now
+    os.environ.update(_SINGLE_THREAD_ENV)
     try:
-        pool = ctx.Pool(jobs, initializer=_worker_init)
+        yield
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def start_fork_server(extra_preload: Sequence[str] = ()) -> None:
+    """Start this process's fork server now, warm (:mod:`evtele.experiments._preload`)
+    and single-threaded; nothing happens if it runs already. Processes forked from it
+    -- the pool's workers, and Dask's under ``--scheduler local:N`` -- start warm."""
+    from multiprocessing import forkserver
+
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["evtele.experiments._preload", *extra_preload])
+    with _single_thread_env():
+        forkserver.ensure_running()
+
+
+def _run_pool(work: list[_Job], jobs: int, stats: RunStats, bar, start_method: str | None) -> None:
+    ctx = mp.get_context(start_method or default_start_method())
+    if ctx.get_start_method() == "forkserver":
+        start_fork_server()
+    with _single_thread_env():  # inherited by the workers spawned now
+        pool = ctx.Pool(jobs, initializer=_worker_init)
     try:
         for result in pool.imap_unordered(_run_job, work, chunksize=1):
             _count(stats, result, bar)
