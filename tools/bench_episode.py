@@ -13,7 +13,10 @@ Figures (best of ``--runs``, since load only ever adds time):
 - ``warm_episode_s``: one episode's loop in a warm process;
 - ``reference_s``: 200,000 calls of ``pinocchio.aba`` on the arm;
 - ``episode_to_reference_ratio`` = ``warm_episode_s / reference_s`` (target:
-  a loop of 0.5 s where the reference takes 0.17 s, i.e. <= 2.94; goal 1.47).
+  a loop of 0.5 s where the reference takes 0.17 s, i.e. <= 2.94; goal 1.47);
+- the same start-up in CPU seconds, which load inflates far less than wall
+  time: ``startup_overhead_cpu_s`` = a fresh ``evtele run``'s CPU minus its
+  loop's CPU minus the bare import's CPU (each measured inside the child).
 
 The children run without ``PYTHONDONTWRITEBYTECODE``, so that evtele's own
 modules load from ``.pyc`` files as on an installed system (an editable
@@ -59,6 +62,35 @@ def _wall(argv: list[str]) -> tuple[float, str]:
     return wall, out.stdout
 
 
+_CPU_CHILD = """
+import json, resource, sys
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+import evtele.sim.episode as ep
+orig, box = ep.run_closed_loop, {}
+def timed(*a, **k):
+    c = cpu(); res = orig(*a, **k); box["loop"] = cpu() - c
+    return res
+ep.run_closed_loop = timed
+from evtele.cli import main
+main(["run"])
+print(json.dumps({"total": cpu(), "loop": box["loop"]}))
+"""
+_BARE_CPU = (
+    "import resource, pinocchio, numpy; r = resource.getrusage(resource.RUSAGE_SELF); "
+    "print(r.ru_utime + r.ru_stime)"
+)
+
+
+def _cpu_startup(py: str) -> tuple[float, float, float]:
+    """(total CPU, loop CPU, bare-import CPU) of a fresh ``evtele run``, from inside."""
+    _, out = _wall([py, "-c", _CPU_CHILD])
+    d = json.loads(out.strip().splitlines()[-1])
+    _, bare = _wall([py, "-c", _BARE_CPU])
+    return d["total"], d["loop"], float(bare)
+
+
 def reference_s(repeats: int = 3) -> float:
     """Best time of 200,000 ``pinocchio.aba`` calls on the two-link arm."""
     from evtele.robot import load_robot
@@ -93,6 +125,12 @@ def main() -> None:
         print(f"fresh run: {wall:.3f} s wall, loop {loops[-1]:.3f} s; bare import {bare[-1]:.3f} s")
     i = int(np.argmin(np.asarray(cold) - np.asarray(loops)))
     overhead = cold[i] - loops[i] - min(bare)
+    cpus = [_cpu_startup(py) for _ in range(args.runs)]
+    cpu_overhead = min(t - lp - b for t, lp, b in cpus)
+    print(
+        "fresh run, CPU s: "
+        + "; ".join(f"total {t:.3f}, loop {lp:.3f}, bare import {b:.3f}" for t, lp, b in cpus)
+    )
 
     from evtele.robot import SHIPPED_ROBOTS_DIR
     from evtele.sim.episode import run_episode
@@ -108,7 +146,8 @@ def main() -> None:
     ref = reference_s()
     ratio = min(warm) / ref
     print(
-        f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s "
+        f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s wall, "
+        f"{cpu_overhead:.3f} CPU s "
         f"(target <= {TARGET_STARTUP_S}); warm loop {min(warm):.3f} s; reference "
         f"({REFERENCE_CALLS} aba calls) {ref:.3f} s; ratio {ratio:.2f} "
         f"(target <= {TARGET_RATIO:.2f})"
@@ -118,6 +157,8 @@ def main() -> None:
         "cold_loop_s": loops[i],
         "bare_import_s": min(bare),
         "startup_overhead_s": overhead,
+        "startup_overhead_cpu_s": cpu_overhead,
+        "cold_loop_cpu_s": min(lp for _, lp, _ in cpus),
         "warm_episode_s": min(warm),
         "reference_s": ref,
         "episode_to_reference_ratio": ratio,
