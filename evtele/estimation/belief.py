@@ -12,12 +12,6 @@ from evtele.errors import DimensionError
 __all__ = ["Gaussian"]
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=float, copy=True)
-    a.setflags(write=False)
-    return a
-
-
 @dataclass(frozen=True, eq=False)
 class Gaussian:
     """An immutable Gaussian belief ``N(mean, cov)`` about the state at step ``k``.
@@ -31,8 +25,12 @@ class Gaussian:
     k: int = 0
 
     def __post_init__(self) -> None:
-        mean = np.asarray(self.mean, dtype=float)
-        cov = np.asarray(self.cov, dtype=float)
+        # beliefs are made thousands of times per episode: skip conversions not needed
+        mean, cov = self.mean, self.cov
+        if type(mean) is not np.ndarray or mean.dtype != np.float64:
+            mean = np.asarray(mean, dtype=float)
+        if type(cov) is not np.ndarray or cov.dtype != np.float64:
+            cov = np.asarray(cov, dtype=float)
         if mean.ndim != 1:
             raise DimensionError(f"Gaussian mean must be a vector, got shape {mean.shape}")
         n = mean.shape[0]
@@ -40,7 +38,8 @@ class Gaussian:
             raise DimensionError(
                 f"Gaussian cov has shape {cov.shape}; it must be ({n}, {n}) to match the mean"
             )
-        object.__setattr__(self, "mean", _readonly(mean))
+        mean = mean.copy()  # no view of the caller's array is kept
+        mean.flags.writeable = False
         # a new array, (cov + cov') * 0.5: no copy of the caller's is kept
         if cov.flags.c_contiguous and n > 0:
             sym = np.empty((n, n))
@@ -48,9 +47,12 @@ class Gaussian:
         else:
             sym = cov + cov.T
             sym *= 0.5
-        sym.setflags(write=False)
-        object.__setattr__(self, "cov", sym)
-        object.__setattr__(self, "k", int(self.k))
+        sym.flags.writeable = False
+        setattr_ = object.__setattr__
+        setattr_(self, "mean", mean)
+        setattr_(self, "cov", sym)
+        if type(self.k) is not int:
+            setattr_(self, "k", int(self.k))
 
     @property
     def n(self) -> int:
