@@ -24,6 +24,7 @@ from numba import njit
 
 __all__ = [
     "cholesky_lower",
+    "euler_step",
     "euler_step_jacobians",
     "euler_step_with_jacobians",
     "symmetrize",
@@ -229,3 +230,14 @@ def euler_step_with_jacobians(dt, q, v, ddq, da_dq, da_dv, minv, x_next, Fx, Fu)
     for i in range(nv):
         x_next[i] = x_next[nv + i] * dt + q[i]
     euler_step_jacobians(dt, da_dq, da_dv, minv, Fx, Fu)
+
+
+@njit(cache=True)
+def euler_step(dt, q, v, a, x_next) -> None:
+    """Semi-implicit Euler into ``x_next [nx]`` (``nq == nv``): ``v + a dt``, then
+    ``q + v+ dt``, the same operations as numpy's."""
+    nv = v.shape[0]
+    for i in range(nv):
+        x_next[nv + i] = v[i] + a[i] * dt
+    for i in range(nv):
+        x_next[i] = q[i] + x_next[nv + i] * dt

@@ -47,7 +47,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
-from evtele._linalg import euler_step_jacobians, euler_step_with_jacobians
+from evtele._linalg import euler_step, euler_step_jacobians, euler_step_with_jacobians
 from evtele.errors import DimensionError, RobotLoadError, UnsupportedRobotError
 
 __all__ = [
@@ -227,6 +227,10 @@ class RobotModel:
         if self.integrator == "euler":
             q, v = x[:nq], x[nq:]
             a = pin.aba(self.model, self.data, q, v, u)
+            if nq == self.nv and x.dtype == np.float64:
+                x_next = np.empty(2 * nq)
+                euler_step(dt, q, v, a, x_next)  # compiled, the same arithmetic
+                return x_next
             v_next = v + a * dt
             return np.concatenate([q + v_next * dt, v_next])
         k1 = self._xdot(x, u)

@@ -63,8 +63,12 @@ class Gaussian:
 
     def same_as(self, other: Gaussian) -> bool:
         """Bit-for-bit equality of mean, covariance and step."""
+        a, b = self.mean, other.mean
+        A, B = self.cov, other.cov
         return (
             self.k == other.k
-            and np.array_equal(self.mean, other.mean)
-            and np.array_equal(self.cov, other.cov)
+            and a.shape == b.shape
+            and bool((a == b).all())
+            and A.shape == B.shape
+            and bool((A == B).all())
         )
