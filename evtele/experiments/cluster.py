@@ -180,7 +180,7 @@ class DaskRunner:
                 host="127.0.0.1",
                 dashboard_address=None,
                 worker_dashboard_address=None,
-                silence_logs=40,
+                silence_logs=50,  # its ERROR lines at shutdown are noise; failures are counted
                 env=dict(_SINGLE_THREAD_ENV),
             )
             client = Client(cluster)
