@@ -135,16 +135,9 @@ def _print_summary(s: dict, out: Path | None) -> None:
         print(f"  results in {out}/ (episode.npz, summary.json)")
 
 
-def with_link_flags(args, task, transport: str = "memory"):
-    """``task`` with its ``[link]`` section overridden by ``--link``, ``--loss``, ..."""
-    from evtele.transport.config import link_from_args
-
-    link = link_from_args(args, task.link, transport)
-    return task if link is None else task.with_overrides(link=link)
-
-
 def cmd_run(args) -> int:
     from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT, run_episode
+    from evtele.transport.config import guarantees_held, with_link_flags
 
     task = _task_from_args(args)
     name, opts = _transport_from_args(args, task)
@@ -174,13 +167,6 @@ def cmd_run(args) -> int:
     _print_summary(res.summary, out)
     _link_warnings(res.summary)
     return 0 if guarantees_held(res.summary) else GUARANTEE_VIOLATED_EXIT
-
-
-def guarantees_held(s: dict) -> bool:
-    """Fact 1 at every settled step, Fact 2 at every decision, predictors agreeing."""
-    return bool(s.get("fact1_settled_ok", s["fact1_ok"]) and s["fact2_ok"]) and bool(
-        s.get("predictors_agree", True)
-    )
 
 
 def _link_warnings(s: dict) -> None:

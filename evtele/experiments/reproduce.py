@@ -403,7 +403,7 @@ def _notes(variant: bool) -> list[str]:
 
 def reproduce_main(args) -> int:
     """``evtele reproduce``: exit 0 when the report's bound checks (Facts 1, 2) pass."""
-    from evtele.cli import with_link_flags
+    from evtele.transport.config import with_link_flags
 
     linked = with_link_flags(args, paper_task())
     res = reproduce(

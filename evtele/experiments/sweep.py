@@ -42,6 +42,7 @@ from evtele.experiments.metrics import AGGREGATED_METRICS, aggregate
 from evtele.experiments.runner import RunStats, run_episodes
 from evtele.experiments.store import EpisodeKey, EpisodeStore, summary_of, task_fingerprint
 from evtele.experiments.tables import RESULT_COLUMNS, result_row, write_csv
+from evtele.transport.config import guarantees_held
 
 __all__ = [
     "PARAMS",
@@ -493,7 +494,7 @@ def print_table(res: SweepResult) -> None:
         if a["n_runs"] == 0:
             print(f"  {vals}  {0:>4} {a['n_failed']:>6}  (every run failed)")
             continue
-        ok = "held" if a["fact1_ok"] and a["fact2_ok"] else "VIOLATED"
+        ok = "held" if guarantees_held(a) else "VIOLATED"
         print(
             f"  {vals}  {a['n_runs']:>4} {a['n_failed']:>6}  {a['R_est_mean']:7.4f} "
             f"{a['R_est_se']:6.4f} {a['P_est_mean']:9.4g} {a['P_est_se']:8.2g}  "
@@ -512,7 +513,7 @@ def sweep_main(args) -> int:
         )
     axes = [parse_axis(k, v) for k, v in zip(params, values, strict=True)]
     check_runs(args.runs, args.seed0, args.jobs)
-    from evtele.cli import with_link_flags
+    from evtele.transport.config import with_link_flags
 
     task = with_link_flags(
         args, resolve_task(args.task, args.duration, getattr(args, "robot", None))
@@ -537,6 +538,6 @@ def sweep_main(args) -> int:
     print(f"  results in {res.results_csv} and {res.aggregated_csv}")
     for key, err in st.failed:
         print(f"evtele: episode {key.stem} failed: {err.splitlines()[0]}", file=sys.stderr)
-    facts = all(a["fact1_ok"] and a["fact2_ok"] for a in res.aggregated.values() if a["n_runs"] > 0)
+    facts = all(guarantees_held(a) for a in res.aggregated.values() if a["n_runs"] > 0)
     missing = any(a["n_failed"] for a in res.aggregated.values())
     return 0 if facts and not st.failed and not missing else 1

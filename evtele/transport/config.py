@@ -24,6 +24,8 @@ __all__ = [
     "add_transport_arguments",
     "add_link_arguments",
     "link_from_args",
+    "with_link_flags",
+    "guarantees_held",
     "parse_bitrate",
 ]
 
@@ -207,3 +209,17 @@ def link_from_args(args: argparse.Namespace, base: Any, transport: str) -> Any:
             if f in vars(args) and getattr(args, f) is not None
         )
         raise ConfigError(f"{flags}: {err}") from None
+
+
+def with_link_flags(args: argparse.Namespace, task: Any, transport: str = "memory") -> Any:
+    """``task`` with its ``[link]`` section overridden by ``--link``, ``--loss``, ..."""
+    link = link_from_args(args, task.link, transport)
+    return task if link is None else task.with_overrides(link=link)
+
+
+def guarantees_held(s: Any) -> bool:
+    """Fact 1 at every settled step, Fact 2 at every decision, and no desync the nodes
+    did not find: what an episode summary (or a sweep point's aggregate) must show."""
+    return bool(s.get("fact1_settled_ok", s["fact1_ok"]) and s["fact2_ok"]) and bool(
+        s.get("predictors_agree", True)
+    )
