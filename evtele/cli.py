@@ -1,39 +1,132 @@
 """The ``evtele`` command line.
 
     evtele run [--task FILE | --robot NAME] [--delta-est F] [--delta-ctrl F] [--seed N]
-               [--control-law predicted|estimated] [--out DIR]
+               [--control-law predicted|estimated] [--out DIR] [--quiet]
                [--transport memory|can] [--can-fd] [--bitrate B] [--data-bitrate B]
-               [--can-interface virtual|socketcan] [--can-channel CH] [--viz]
+               [--can-interface virtual|socketcan] [--can-channel CH] [--viz [--viz-wait]]
     evtele robots [--check]
-    evtele demo [--out DIR]
-    evtele replay DIR --html FILE
+    evtele demo [--out DIR] [--seed N]
+    evtele replay DIR [--html FILE]
     evtele plot DIR [--png FILE]
     evtele sweep (--task FILE | --robot NAME) --param KEY --values V1,V2 [--param ...]
                  --runs 50 [--jobs N | --scheduler ADDRESS|local:N] --out DIR
     evtele reproduce [--runs 50] [--out DIR] [--scheduler ADDRESS|local:N]
+    evtele --version          python -m evtele ...
 
-Every user error is one line on stderr (exit code 2), never a traceback.
+Every user error is one line on stderr (exit code 2), never a traceback, and is
+found before any work starts: nothing is written.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
+from typing import Any, NoReturn
 
-from evtele.errors import EvteleError
+from evtele import __version__
+from evtele.errors import ConfigError, EvteleError
 
 __all__ = ["main", "build_parser"]
 
 PAPER_TASK = "two_link_arm/reach.toml"
+DESCRIPTION = (
+    "evtele: event-based estimation and control for operating a robot over a "
+    "bandwidth-limited link. 'evtele demo' runs the paper's scenario end to end."
+)
+#: Episodes at least this long (simulated seconds) get a progress bar on a terminal.
+PROGRESS_MIN_S = 5.0
+#: Bit rates a CAN controller can be set to: classic/nominal, and CAN FD's data phase.
+NOMINAL_BITRATE_RANGE = (10_000, 1_000_000)
+DATA_BITRATE_MAX = 12_000_000
+DEFAULT_DATA_BITRATE = 2_000_000
+PROGRESS_MININTERVAL_S = 0.1
+_TASK_LINK = "the task's [link] value"
+_NONE_DEFAULTS = {
+    "float_format": "the task's [wire] float_format",
+    "can_channel": "none",
+    "latency": _TASK_LINK,
+    "jitter": _TASK_LINK,
+    "loss": _TASK_LINK,
+    "burst_length": _TASK_LINK,
+    "link_seed": _TASK_LINK,
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argparse parser whose usage errors are one line, like evtele's own errors."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"evtele: error: {message}; see '{self.prog} --help'", file=sys.stderr)
+        sys.exit(2)
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows every flag's default, except where there is none to show (None, a switch)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default is None or isinstance(action.default, bool) or "default" in text:
+            return action.help
+        return super()._get_help_string(action)
+
+
+# ------------------------------------------------------------- validation
+def _finite(value: float | None, flag: str, *, minimum: float, strict: bool, key: str) -> None:
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    if not ok:
+        rel = ">" if strict else ">="
+        raise ConfigError(
+            f"{flag} {value:g}: must be a finite number {rel} {minimum:g} "
+            f"(command line; overrides the task's {key})"
+        )
+
+
+def _check_seed(seed: int, flag: str = "--seed") -> None:
+    if seed < 0:
+        raise ConfigError(f"{flag} must be an integer >= 0, got {seed}")
+
+
+def _check_run_overrides(args: argparse.Namespace) -> None:
+    _finite(args.delta_est, "--delta-est", minimum=0, strict=False, key="triggers.delta_est")
+    _finite(args.delta_ctrl, "--delta-ctrl", minimum=0, strict=False, key="triggers.delta_ctrl")
+    _finite(args.duration, "--duration", minimum=0, strict=True, key="scenario.duration_s")
+    _check_seed(args.seed)
+
+
+def _check_bitrates(args: argparse.Namespace) -> None:
+    lo, hi = NOMINAL_BITRATE_RANGE
+    if not lo <= args.bitrate <= hi:
+        raise ConfigError(
+            f"--bitrate {args.bitrate}: a CAN bus runs at {lo // 1000} kbit/s to "
+            f"{hi // 1_000_000} Mbit/s, e.g. 500k or 1M"
+        )
+    if args.data_bitrate is None:
+        args.data_bitrate = DEFAULT_DATA_BITRATE
+        return
+    if not args.can_fd:
+        raise ConfigError("--data-bitrate needs --can-fd (classic CAN has no data phase)")
+    if not args.bitrate <= args.data_bitrate <= DATA_BITRATE_MAX:
+        raise ConfigError(
+            f"--data-bitrate {args.data_bitrate}: must lie between --bitrate "
+            f"({args.bitrate}) and {DATA_BITRATE_MAX // 1_000_000} Mbit/s, e.g. 2M"
+        )
 
 
 def _task_from_args(args):
     from evtele.robot import SHIPPED_ROBOTS_DIR
     from evtele.sim.task import default_task, load_task
 
+    _check_run_overrides(args)
     if args.task and args.robot:
-        raise EvteleError("give either --task FILE or --robot NAME, not both")
+        raise ConfigError("give either --task FILE or --robot NAME, not both")
+    if args.task is not None and not args.task.strip():
+        raise ConfigError("--task '': give a task file, e.g. robots/two_link_arm/reach.toml")
+    if args.robot is not None and not args.robot.strip():
+        raise ConfigError("--robot '': give a robot name; 'evtele robots' lists them")
     if args.task:
         p = Path(args.task)
         if not p.is_file() and (SHIPPED_ROBOTS_DIR / args.task).is_file():
@@ -62,7 +155,8 @@ def _transport_from_args(args, task) -> tuple[str, dict]:
 
     if args.transport not in available_transports():
         names = ", ".join(available_transports())
-        raise EvteleError(f"--transport {args.transport!r} is unknown; available: {names}")
+        raise ConfigError(f"--transport {args.transport!r} is unknown; available: {names}")
+    _check_bitrates(args)
     if args.float_format is None:
         args.float_format = task.float_format
     opts = TransportOptions.from_args(args).kwargs()
@@ -70,11 +164,41 @@ def _transport_from_args(args, task) -> tuple[str, dict]:
     return args.transport, opts
 
 
+def _progress(task, args: argparse.Namespace, stream: Any = None):
+    """A tqdm bar over the episode's steps, or None: only on a terminal, unless --quiet,
+    for episodes of at least :data:`PROGRESS_MIN_S` seconds."""
+    stream = sys.stderr if stream is None else stream
+    if getattr(args, "quiet", False) or task.duration_s < PROGRESS_MIN_S:
+        return None
+    isatty = getattr(stream, "isatty", None)
+    if isatty is None or not isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(
+        total=task.n_steps,
+        desc=task.name,
+        unit="step",
+        file=stream,
+        leave=False,
+        mininterval=PROGRESS_MININTERVAL_S,
+    )
+
+
 def _held(ok: bool) -> str:
     return "held" if ok else "VIOLATED"
 
 
-def _print_summary(s: dict, out: Path | None) -> None:
+def final_errors(arrays: dict) -> tuple[float, float]:
+    """``|q_K - q_goal|`` (rad, m for a prismatic joint) and ``|v_K - v_goal|`` (rad/s, m/s)."""
+    import numpy as np
+
+    e = np.asarray(arrays["x_true"])[-1] - np.asarray(arrays["x_goal"])
+    nq = e.shape[0] // 2  # nq == nv in scope
+    return float(np.linalg.norm(e[:nq])), float(np.linalg.norm(e[nq:]))
+
+
+def _print_summary(s: dict, out: Path | None, arrays: dict | None = None) -> None:
     rows = [
         ("task", s.get("task")),
         ("seed", s.get("seed")),
@@ -95,7 +219,12 @@ def _print_summary(s: dict, out: Path | None) -> None:
             "final error |x_K - x_goal|",
             f"{s['final_error']:.4g} (start-goal {s['start_goal_distance']:.4g})",
         ),
-        ("realised cost", f"{s['realized_cost']:.6g}"),
+    ]
+    if arrays is not None:
+        eq, ev = final_errors(arrays)
+        rows.append(("  position / velocity", f"{eq:.4g} rad / {ev:.4g} rad/s"))
+    rows += [
+        ("realised cost (9)", f"{s['realized_cost']:.6g}"),
         ("wall time", f"{s['wall_time_s']:.2f} s"),
     ]
     if s.get("bus_load") is not None:
@@ -135,14 +264,75 @@ def _print_summary(s: dict, out: Path | None) -> None:
         print(f"  results in {out}/ (episode.npz, summary.json)")
 
 
+def _run_with_progress(task, seed: int, args, *, on_step=None, **kw):
+    """``run_episode`` with a progress bar (see :func:`_progress`) fed by ``on_step``."""
+    from evtele.sim.episode import run_episode
+
+    bar = _progress(task, args)
+    step = on_step
+    if bar is not None:
+
+        def step(k, *a):
+            if on_step is not None:
+                on_step(k, *a)
+            bar.update(1)
+
+    try:
+        return run_episode(task, seed, on_step=step, **kw)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _wait_for_browser(viewer, stdin=None, poll_s: float = 0.2) -> str:
+    """Block until a browser holds a connection to the viewer or Enter is pressed."""
+    import select
+    import time
+    from urllib.parse import urlparse
+
+    stdin = sys.stdin if stdin is None else stdin
+    port = urlparse(viewer.url).port
+    tty = hasattr(stdin, "fileno") and stdin.isatty()
+    print(f"open {viewer.url} in a browser (or press Enter) to start", file=sys.stderr)
+    while True:
+        if port is not None and _connections_to(port) > 0:
+            return "browser"
+        if tty:
+            ready, _, _ = select.select([stdin], [], [], poll_s)
+            if ready:
+                stdin.readline()
+                return "enter"
+        else:
+            time.sleep(poll_s)
+
+
+def _connections_to(port: int) -> int:
+    """Established TCP connections to local ``port`` (Linux /proc/net/tcp; 0 elsewhere)."""
+    n = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as f:
+                next(f, None)
+                for line in f:
+                    parts = line.split()
+                    local, state = parts[1], parts[3]
+                    if state == "01" and int(local.rsplit(":", 1)[1], 16) == port:
+                        n += 1
+        except (OSError, ValueError, IndexError):
+            continue
+    return n
+
+
 def cmd_run(args) -> int:
-    from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT, run_episode
+    from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT
     from evtele.transport.config import guarantees_held, with_link_flags
 
     task = _task_from_args(args)
     name, opts = _transport_from_args(args, task)
     task = with_link_flags(args, task, name)
-    out = Path(args.out) if args.out else None
+    if args.viz_wait and not args.viz:
+        raise ConfigError("--viz-wait needs --viz")
+    out = None if args.out is None else _check_out(args.out)
     on_step = None
     viewer = None
     if args.viz:
@@ -153,18 +343,33 @@ def cmd_run(args) -> int:
 
         viewer = LiveViewer(robot, np.asarray(task.x_goal), realtime=True)
         print(f"meshcat viewer at {viewer.url}", file=sys.stderr)
+        if args.viz_wait:
+            _wait_for_browser(viewer)
 
         def on_step(k, x_true, p_hat, p_check, est_sent, ctrl_sent):
             viewer.update(k, x_true, p_hat.mean, p_check.mean, est_sent, ctrl_sent)
 
+    created = _NewFiles(out, ["can.log"] if name == "can" else [])
     try:
-        res = run_episode(
-            task, args.seed, transport=name, transport_options=opts, out_dir=out, on_step=on_step
+        res = _run_with_progress(
+            task,
+            args.seed,
+            args,
+            transport=name,
+            transport_options=opts,
+            out_dir=out,
+            on_step=on_step,
         )
+    except BaseException:
+        created.remove()  # a failed run leaves nothing behind
+        raise
     finally:
         if viewer is not None:
+            if args.viz_wait and sys.stdin.isatty():
+                print("press Enter to close the viewer", file=sys.stderr)
+                sys.stdin.readline()
             viewer.close()
-    _print_summary(res.summary, out)
+    _print_summary(res.summary, out, res.arrays)
     _link_warnings(res.summary)
     return 0 if guarantees_held(res.summary) else GUARANTEE_VIOLATED_EXIT
 
@@ -187,28 +392,59 @@ def _link_warnings(s: dict) -> None:
         )
 
 
+class _NewFiles:
+    """Files (and the folder) a run would create, to remove them if it fails."""
+
+    def __init__(self, out: Path | None, names: list[str]) -> None:
+        self.out = out
+        self.folder_new = out is not None and not out.exists()
+        self.new = [] if out is None else [out / n for n in names if not (out / n).exists()]
+
+    def remove(self) -> None:
+        for f in self.new:
+            try:
+                f.unlink()
+            except OSError:
+                pass
+        if self.folder_new and self.out is not None:
+            try:
+                self.out.rmdir()  # only if empty
+            except OSError:
+                pass
+
+
+def _check_out(text: str, flag: str = "--out") -> Path:
+    from evtele.outpaths import check_output_dir
+
+    return check_output_dir(text, flag)
+
+
 def cmd_demo(args) -> int:
     """The paper's scenario end to end: one episode, what it saved against periodic
     communication, its plot and replay, and where they are."""
     from evtele.robot import SHIPPED_ROBOTS_DIR
-    from evtele.sim.episode import run_episode
     from evtele.sim.task import load_task
 
-    out = Path(args.out)
+    _check_seed(args.seed)
+    out = _check_out(args.out)
     task = load_task(SHIPPED_ROBOTS_DIR / PAPER_TASK)
     print(f"evtele demo: {task.description}")
-    res = run_episode(task, args.seed, out_dir=out)
+    res = _run_with_progress(task, args.seed, args, out_dir=out)
     s = res.summary
-    _print_summary(s, out)
-    periodic = run_episode(task.with_overrides(delta_est=0.0, delta_ctrl=0.0), args.seed)
+    _print_summary(s, out, res.arrays)
+    periodic = _run_with_progress(
+        task.with_overrides(delta_est=0.0, delta_ctrl=0.0), args.seed, args
+    )
     p = periodic.summary
     print("  against periodic communication (delta_est = delta_ctrl = 0, same seed):")
     print(f"    estimates {s['n_est']} vs {p['n_est']}, policies {s['n_ctrl']} vs {p['n_ctrl']}")
     total, total_p = s["bytes_est"] + s["bytes_ctrl"], p["bytes_est"] + p["bytes_ctrl"]
-    print(
-        f"    bytes {total} vs {total_p} ({100 * (1 - total / total_p):.1f} % saved); "
-        f"final error {s['final_error']:.4g} vs {p['final_error']:.4g}"
-    )
+    print(f"    bytes {total} vs {total_p} ({100 * (1 - total / total_p):.1f} % saved)")
+    print(f"    realised cost (9) {s['realized_cost']:.4g} vs {p['realized_cost']:.4g}")
+    eq, ev = final_errors(res.arrays)
+    pq, pv = final_errors(periodic.arrays)
+    print(f"    final position error {eq:.4g} vs {pq:.4g} rad")
+    print(f"    final velocity error {ev:.4g} vs {pv:.4g} rad/s")
     if s.get("bus_load") is not None and p.get("bus_load") is not None:
         print(f"    modelled bus load {100 * s['bus_load']:.1f} % vs {100 * p['bus_load']:.1f} %")
     try:
@@ -224,7 +460,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_robots(args) -> int:
-    from evtele.robot import available_robots, robot_scope
+    from evtele.robot import available_robots, quick_scope, robot_scope
     from evtele.sim.task import find_tasks
 
     tasks = find_tasks()
@@ -233,59 +469,134 @@ def cmd_robots(args) -> int:
         for f in files:
             print(f"  {robot}/{f.name}")
     print("Robots (evtele run --robot NAME; in scope: fixed base, revolute/prismatic joints):")
-    for name, src in available_robots().items():
-        if not args.check:
-            print(f"  {name:<28} {src}")
-            continue
-        # Loading is the only sure test of scope, and takes up to seconds per robot:
-        # print each line as soon as it is known.
-        why = robot_scope([name])[name]
-        print(f"  {name:<28} {src:<20} {'in scope' if why is None else 'out: ' + why}", flush=True)
+    robots = available_robots()
+    erd = [n for n, src in robots.items() if src == "example-robot-data"]
+    quick = {} if args.check else quick_scope(erd)
+    for name, src in robots.items():
+        if args.check:
+            # Loading is the only sure test of scope, and takes up to seconds per robot:
+            # print each line as soon as it is known.
+            why = robot_scope([name])[name]
+        elif src == "example-robot-data":
+            why = quick[name]
+        else:
+            why = None  # shipped: the tests run every shipped robot
+        mark = "in scope" if why is None else "out: " + why
+        print(f"  {name:<28} {src:<20} {mark}", flush=True)
     if not args.check:
-        print("(evtele robots --check loads each robot and marks it in or out of scope; ~1 min)")
+        print("(read from the robot descriptions; evtele robots --check loads each robot, ~1 min)")
     return 0
 
 
+def _episode_dir(text: str) -> Path:
+    d = Path(text)
+    if not text.strip() or not d.is_dir():
+        raise ConfigError(f"episode folder {text!r} does not exist; give the --out of a run")
+    return d
+
+
 def cmd_replay(args) -> int:
+    from evtele.outpaths import check_output_file
+
+    d = _episode_dir(args.dir)
+    html = check_output_file(args.html if args.html is not None else d / "replay.html", "--html")
     from evtele.viz import write_replay_html
 
-    path = write_replay_html(Path(args.dir), Path(args.html))
+    path = write_replay_html(d, html)
     print(f"wrote {path}")
     return 0
 
 
 def cmd_plot(args) -> int:
+    from evtele.outpaths import check_output_file
+
+    d = _episode_dir(args.dir)
+    png = check_output_file(args.png if args.png is not None else d / "episode.png", "--png")
     from evtele.viz import plot_episode
 
-    d = Path(args.dir)
-    path = plot_episode(d, Path(args.png) if args.png else d / "episode.png")
+    path = plot_episode(d, png)
     print(f"wrote {path}")
     return 0
 
 
+def _check_sweep_numbers(args) -> None:
+    if args.runs < 1:
+        raise ConfigError(f"--runs must be >= 1, got {args.runs}")
+    if args.jobs < 0:
+        raise ConfigError(f"--jobs must be >= 0 (0 = all cores), got {args.jobs}")
+    _check_seed(args.seed0, "--seed (or --seed0)")
+    _finite(args.duration, "--duration", minimum=0, strict=True, key="scenario.duration_s")
+
+
 def cmd_sweep(args) -> int:
+    from evtele.experiments.folder_lock import claim_folder
     from evtele.experiments.sweep import sweep_main
 
-    return sweep_main(args)
+    _check_sweep_numbers(args)
+    _check_out(args.out)
+    with claim_folder(args.out):  # the grid's tasks are checked by sweep_main
+        return sweep_main(args)
 
 
 def cmd_reproduce(args) -> int:
+    from evtele.experiments.folder_lock import claim_folder
     from evtele.experiments.reproduce import reproduce_main
 
-    return reproduce_main(args)
+    _check_sweep_numbers(args)
+    _check_out(args.out)
+    with claim_folder(args.out):
+        return reproduce_main(args)
 
 
+# ------------------------------------------------------------------ parser
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", help="task file (TOML), e.g. robots/two_link_arm/reach.toml")
-    p.add_argument("--robot", help="robot name or URDF path; uses its reach.toml or a default task")
+    p.add_argument(
+        "--task",
+        help="task file (TOML), a path or relative to the shipped robots/ folder, e.g. "
+        "two_link_arm/reach.toml (default: the paper's task)",
+    )
+    p.add_argument(
+        "--robot", help="robot name or URDF path; uses its reach.toml, else a default task"
+    )
     p.add_argument(
         "--default-task", action="store_true", help="with --robot: ignore shipped task files"
     )
-    p.add_argument("--delta-est", type=float, help="estimation threshold (12); 0 = periodic")
-    p.add_argument("--delta-ctrl", type=float, help="control threshold (16); 0 = periodic")
+    p.add_argument(
+        "--delta-est", type=float, help="estimation threshold (12); 0 = periodic (default: task's)"
+    )
+    p.add_argument(
+        "--delta-ctrl", type=float, help="control threshold (16); 0 = periodic (default: task's)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the episode's random generator")
-    p.add_argument("--control-law", choices=["predicted", "estimated"], help="(19) or (20)")
-    p.add_argument("--duration", type=float, help="override the task duration, s")
+    p.add_argument(
+        "--control-law",
+        choices=["predicted", "estimated"],
+        help="input from the predicted (19) or the estimated (20) state (default: task's)",
+    )
+    p.add_argument("--duration", type=float, help="episode duration, s (default: task's)")
+
+
+def _add_sweep_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", type=int, default=50, help="seeds per point")
+    p.add_argument("--jobs", type=int, default=0, help="parallel processes (0 = all cores)")
+    p.add_argument("--duration", type=float, help="override the task duration, s (default: task's)")
+    p.add_argument(
+        "--seed",
+        "--seed0",
+        dest="seed0",
+        metavar="N",
+        type=int,
+        default=0,
+        help="first seed; runs use seed .. seed+runs-1 (--seed0 is a deprecated alias)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _say_none_defaults(p: argparse.ArgumentParser) -> None:
+    """Say in the help what the transport and link options' ``None`` defaults mean."""
+    for a in p._actions:
+        if a.dest in _NONE_DEFAULTS and "default" not in (a.help or ""):
+            a.help = f"{a.help} (default: {_NONE_DEFAULTS[a.dest]})"
 
 
 def _add_scheduler_option(p: argparse.ArgumentParser) -> None:
@@ -299,76 +610,98 @@ def _add_scheduler_option(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from evtele.transport.config import add_link_arguments, add_transport_arguments
 
-    ap = argparse.ArgumentParser(prog="evtele", description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    fmt: dict[str, Any] = {"formatter_class": _Formatter}
+    ap = _Parser(prog="evtele", description=DESCRIPTION, **fmt)
+    ap.add_argument("--version", action="version", version=f"evtele {__version__}")
+    sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run one episode and print a summary")
+    p = sub.add_parser("run", help="run one episode and print a summary", **fmt)
     _add_run_options(p)
-    p.add_argument("--out", help="output folder for episode.npz and summary.json")
+    p.add_argument(
+        "--out", help="output folder for episode.npz and summary.json (default: none written)"
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_transport_arguments(p)
     add_link_arguments(p)
-    p.set_defaults(float_format=None)  # None: the task file's [wire] float_format
+    # None: the task file's [wire] float_format; and --data-bitrate given or not
+    p.set_defaults(float_format=None, data_bitrate=None)
+    _say_none_defaults(p)
     p.add_argument("--viz", action="store_true", help="show the episode live in meshcat")
+    p.add_argument(
+        "--viz-wait",
+        action="store_true",
+        help="with --viz: start when a browser connects (or Enter), close on Enter",
+    )
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("demo", help="the paper's scenario end to end")
-    p.add_argument("--out", default="out/demo")
-    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("demo", help="the paper's scenario end to end", **fmt)
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("robots", help="list robots and task files")
+    p = sub.add_parser("robots", help="list robots and task files, marking those in scope", **fmt)
     p.add_argument("--check", action="store_true", help="load each robot: in or out of scope, why")
     p.set_defaults(func=cmd_robots)
 
-    p = sub.add_parser("replay", help="write a self-contained HTML replay of an episode")
-    p.add_argument("dir")
-    p.add_argument("--html", required=True)
+    p = sub.add_parser("replay", help="write a self-contained HTML replay of an episode", **fmt)
+    p.add_argument("dir", help="episode folder (the --out of evtele run)")
+    p.add_argument("--html", help="replay page to write (default: DIR/replay.html)")
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("plot", help="plot an episode in the layout of the paper's Fig. 5")
-    p.add_argument("dir")
-    p.add_argument("--png")
+    p = sub.add_parser("plot", help="plot an episode in the layout of the paper's Fig. 5", **fmt)
+    p.add_argument("dir", help="episode folder (the --out of evtele run)")
+    p.add_argument("--png", help="image to write (default: DIR/episode.png)")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("sweep", help="Monte-Carlo sweep over a grid of task keys")
-    p.add_argument("--task", help="task file (TOML), e.g. robots/two_link_arm/reach.toml")
-    p.add_argument("--robot", help="robot name; uses its reach.toml or a default task")
+    p = sub.add_parser("sweep", help="Monte-Carlo sweep over a grid of task keys", **fmt)
+    p.add_argument(
+        "--task",
+        help="task file (TOML), e.g. robots/two_link_arm/reach.toml (default: --robot)",
+    )
+    p.add_argument(
+        "--robot",
+        help="robot name; uses its reach.toml or a default task (default: --task)",
+    )
     p.add_argument(
         "--param",
         action="append",
         help="task key to sweep, dotted (triggers.delta_est, noise.measurement_std, ...); "
-        "repeat --param KEY --values ... for a grid",
+        "repeat --param KEY --values ... for a grid (default: none, the task as it is)",
     )
     p.add_argument(
         "--values",
         action="append",
-        help="comma-separated values of the --param before it (TOML values: 0.01, kl, [1, 2])",
+        help="comma-separated values of the --param before it (TOML values: 0.01, kl, "
+        "[1, 2]; default: none)",
     )
-    p.add_argument("--runs", type=int, default=50)
-    p.add_argument("--jobs", type=int, default=0, help="parallel processes (0 = all cores)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--duration", type=float, help="override the task duration, s")
-    p.add_argument("--seed0", type=int, default=0, help="first seed")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--out", required=True, help="output folder (resumable; locked while it runs)")
+    _add_sweep_common(p)
     add_link_arguments(p)
+    _say_none_defaults(p)
     _add_scheduler_option(p)
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report")
-    p.add_argument("--runs", type=int, default=50)
-    p.add_argument("--out", default="out/reproduce")
-    p.add_argument("--jobs", type=int, default=0)
-    p.add_argument("--duration", type=float, help="shorter episodes for a quick check, s")
-    p.add_argument("--seed0", type=int, default=0, help="first seed")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p = sub.add_parser("reproduce", help="the paper's Sec. IV: Figs. 5-8 and a report", **fmt)
+    p.add_argument("--out", default="out/reproduce", help="output folder (resumable)")
+    _add_sweep_common(p)
     add_link_arguments(p)
+    _say_none_defaults(p)
     _add_scheduler_option(p)
     p.set_defaults(func=cmd_reproduce)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or a usage error (2), already printed
+        return int(exc.code or 0) if isinstance(exc.code, int | None) else 2
+    if args.cmd is None:
+        parser.print_help(sys.stderr)
+        print("evtele: error: give a command, e.g. 'evtele demo' or 'evtele run'", file=sys.stderr)
+        return 2
     try:
         return int(args.func(args))
     except EvteleError as err:

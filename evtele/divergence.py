@@ -83,7 +83,7 @@ class KLDivergence(Divergence):
 
     name = "kl"
 
-    def _eval(self, mu1, S1, mu2, S2):
+    def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
         return kl_gaussian(mu1, S1, mu2, S2)
 
 
@@ -97,7 +97,7 @@ class ReversedKLDivergence(Divergence):
 
     name = "kl_reversed"
 
-    def _eval(self, mu1, S1, mu2, S2):
+    def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
         kl, status = kl_gaussian_kernel(
             np.ascontiguousarray(mu2, dtype=float),
             np.ascontiguousarray(S2, dtype=float),
@@ -114,7 +114,7 @@ class MeanNormDivergence(Divergence):
 
     name = "mean_norm"
 
-    def _eval(self, mu1, S1, mu2, S2):
+    def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
         return float(np.linalg.norm(mu1 - mu2))
 
 
@@ -124,7 +124,7 @@ class MahalanobisDivergence(Divergence):
 
     name = "mahalanobis"
 
-    def _eval(self, mu1, S1, mu2, S2):
+    def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
         m2, status = mahalanobis_sq_kernel(
             np.ascontiguousarray(mu1 - mu2, dtype=float), np.ascontiguousarray(S2, dtype=float)
         )

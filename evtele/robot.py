@@ -56,6 +56,7 @@ __all__ = [
     "available_robots",
     "in_scope_robots",
     "robot_scope",
+    "quick_scope",
     "Measurement",
     "JointPositionMeasurement",
     "EndEffectorPositionMeasurement",
@@ -66,8 +67,18 @@ Integrator = Literal["euler", "rk4"]
 
 _log = logging.getLogger(__name__)
 
+
+def _shipped_robots_dir() -> Path:
+    """``evtele/robots`` inside an installed wheel, else ``robots/`` at the top of the
+    checkout (an editable install or a plain checkout). pyproject.toml maps the
+    checkout's ``robots/`` into the wheel as ``evtele/robots``."""
+    pkg = Path(__file__).resolve().parent
+    installed = pkg / "robots"
+    return installed if installed.is_dir() else pkg.parent / "robots"
+
+
 #: Folder of the robot descriptions and task files that ship with evtele.
-SHIPPED_ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+SHIPPED_ROBOTS_DIR = _shipped_robots_dir()
 
 # example-robot-data robots that need a reduction to fit the scope, with the
 # joints to lock at their neutral position.
@@ -186,6 +197,26 @@ class RobotModel:
             u_max=self.u_max if u_max is None else np.asarray(u_max, dtype=float),
             source=self.source,
         )
+
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """``[nq]`` lower and upper joint position limits from the URDF; ``-inf``/``inf``
+        where a joint has none (equal limits, URDF's "unspecified" 0 0, or not finite)."""
+        lo = np.asarray(self.model.lowerPositionLimit, dtype=float).copy()
+        hi = np.asarray(self.model.upperPositionLimit, dtype=float).copy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            span = hi - lo
+        unlimited = ~((span > 0) & np.isfinite(span))
+        lo[unlimited], hi[unlimited] = -np.inf, np.inf
+        return lo, hi
+
+    def joint_names_q(self) -> list[str]:
+        """Name of the joint of each configuration coordinate, ``[nq]``."""
+        names = [""] * self.nq
+        for jid in range(1, self.model.njoints):
+            j = self.model.joints[jid]
+            for i in range(j.idx_q, j.idx_q + j.nq):
+                names[i] = str(self.model.names[jid])
+        return names
 
     def neutral_state(self) -> np.ndarray:
         """``[nx]``: neutral configuration, zero velocity."""
@@ -378,6 +409,53 @@ def robot_scope(names: list[str] | None = None) -> dict[str, str | None]:
     return out
 
 
+_OUT_OF_SCOPE_JOINTS = ("floating", "planar", "continuous")
+
+
+def quick_scope(names: list[str] | None = None) -> dict[str, str | None]:
+    """Like :func:`robot_scope`, from each robot's description alone, without building it.
+
+    A robot is out of scope if example-robot-data adds a free-flyer base, if it
+    is described by SDF rather than URDF (not read here), or if its URDF has a
+    floating, planar or continuous joint. Reading the XML of all of
+    example-robot-data takes well under a second; ``tests/test_cli.py`` checks
+    the result against ``tests/robots_in_scope.txt`` (made by full loading).
+    """
+    import example_robot_data as erd
+
+    names = list(erd.ROBOTS) if names is None else names
+    out: dict[str, str | None] = {}
+    for name in names:
+        loader = erd.ROBOTS.get(name)
+        if loader is None:
+            out[name] = "not an example-robot-data name"
+        elif loader.free_flyer:
+            out[name] = "free-flyer base"
+        elif not loader.urdf_filename:
+            out[name] = "SDF description (not checked)"
+        else:
+            out[name] = _urdf_joint_scope(loader)
+    return out
+
+
+def _urdf_joint_scope(loader: type) -> str | None:
+    from os.path import join
+
+    from example_robot_data.robots_loader import getModelPath
+
+    rel = join(loader.path, loader.urdf_subpath, loader.urdf_filename)  # type: ignore[attr-defined]
+    try:
+        root = ET.parse(join(loader.model_path or getModelPath(rel), rel)).getroot()  # type: ignore[attr-defined]
+    except (OSError, ET.ParseError) as err:
+        return f"description not readable ({type(err).__name__})"
+    except Exception as err:  # getModelPath raises IOError subclasses or others
+        return f"description not found ({type(err).__name__})"
+    for j in root.iter("joint"):
+        if j.get("type") in _OUT_OF_SCOPE_JOINTS:
+            return f"joint {j.get('name')!r} is {j.get('type')}"
+    return None
+
+
 def in_scope_robots() -> list[str]:
     """example-robot-data names that load with a fixed base and ``nq == nv``, in its order.
 
@@ -404,7 +482,6 @@ def load_robot(
     """
     spec = str(name_or_path)
     p = Path(spec)
-    kwargs = dict(ts_s=ts_s, integrator=integrator)
     if spec.endswith(".urdf") or p.suffix == ".urdf" or p.is_file():
         model, vis, col = _load_urdf(p)
         name = p.stem
@@ -430,7 +507,8 @@ def load_robot(
         ee_frame=frame,
         u_max=np.zeros(0) if u_max is None else np.asarray(u_max, dtype=float),
         source=source,
-        **kwargs,
+        ts_s=ts_s,
+        integrator=integrator,
     )
 
 
@@ -446,37 +524,85 @@ def _load_urdf(path: Path) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMo
         raise RobotLoadError(
             f"URDF file {str(path)!r} is not well-formed XML ({err}); fix the XML"
         ) from err
+    _check_urdf_numbers(ET.fromstring(path.read_bytes()), path)
     with _native_stderr_captured() as native:
         try:
             model = pin.buildModelFromUrdf(str(path))
         except Exception as err:  # pinocchio raises ValueError/RuntimeError with C++ text
-            failure = err
+            failure: Exception | None = err
         else:
             failure = None
-    if failure is not None:
-        # urdfdom states the actual reason (which joint, which link) only on fd 2;
-        # the exception itself just says "does not contain a valid URDF model".
-        lines = native.text.splitlines()
-        reasons = [ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("Error:")]
+    # urdfdom states the actual reason (which joint, which link) only on fd 2; the
+    # exception just says "does not contain a valid URDF model". An "Error:" line
+    # with a model built means urdfdom skipped an element (a mass it could not
+    # read becomes 0): refuse that too rather than run a different robot.
+    lines = native.text.splitlines()
+    reasons = [ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("Error:")]
+    if failure is not None or reasons:
         first = str(failure).strip().splitlines()[0] if str(failure).strip() else ""
         reason = reasons[0] if reasons else first or type(failure).__name__
         raise RobotLoadError(
-            f"URDF file {str(path)!r} could not be parsed ({reason}); fix the joint/link "
-            f"definitions"
+            f"URDF file {str(path)!r} could not be parsed completely ({reason}); fix the "
+            f"joint/link definitions"
         ) from failure
     if native.text.strip():
         _log.warning("URDF parser on %s: %s", path, " ".join(native.text.split()))
     pkg_dirs = [str(path.parent), str(path.parent.parent)]
-    try:
-        vis = pin.buildGeomFromUrdf(
-            model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs
-        )
-        col = pin.buildGeomFromUrdf(
-            model, str(path), pin.GeometryType.COLLISION, package_dirs=pkg_dirs
-        )
-    except Exception:  # meshes not found: dynamics still work, only rendering needs them
-        vis = col = None
+    with _native_stderr_captured():  # the geometry pass parses the file again
+        try:
+            vis = pin.buildGeomFromUrdf(
+                model, str(path), pin.GeometryType.VISUAL, package_dirs=pkg_dirs
+            )
+            col = pin.buildGeomFromUrdf(
+                model, str(path), pin.GeometryType.COLLISION, package_dirs=pkg_dirs
+            )
+        except Exception:  # meshes not found: dynamics still work, only rendering needs them
+            vis = col = None
     return model, vis, col
+
+
+# URDF attributes that must be finite numbers (space-separated lists allowed),
+# with the elements they sit on. urdfdom reads "nan" and "inf" as valid floats
+# for some of them, or drops the element with only a message on fd 2.
+_URDF_NUMBERS: dict[str, tuple[str, ...]] = {
+    "mass": ("value",),
+    "inertia": ("ixx", "ixy", "ixz", "iyy", "iyz", "izz"),
+    "origin": ("xyz", "rpy"),
+    "axis": ("xyz",),
+    "limit": ("lower", "upper", "effort", "velocity"),
+    "dynamics": ("damping", "friction"),
+}
+
+
+def _check_urdf_numbers(root: ET.Element, path: Path) -> None:
+    """Refuse a URDF number that is not finite (``nan``, ``inf``), or a negative mass."""
+    for el in root.iter():
+        for attr in _URDF_NUMBERS.get(el.tag, ()):
+            text = el.get(attr)
+            if text is None:
+                continue
+            try:
+                values = [float(v) for v in text.split()]
+            except ValueError:
+                continue  # urdfdom names the bad token itself; see _load_urdf
+            bad = [v for v in values if not np.isfinite(v)]
+            if el.tag == "mass":
+                bad += [v for v in values if v < 0]
+            if bad:
+                where = _urdf_owner(root, el)
+                raise RobotLoadError(
+                    f"URDF file {str(path)!r}: {where}<{el.tag} {attr}={text!r}> must be a "
+                    f"finite number{' >= 0' if el.tag == 'mass' else ''}; fix the value"
+                )
+
+
+def _urdf_owner(root: ET.Element, target: ET.Element) -> str:
+    """``"link 'name' "`` or ``"joint 'name' "`` that holds ``target``, else ``""``."""
+    for tag in ("link", "joint"):
+        for owner in root.iter(tag):
+            if any(e is target for e in owner.iter()):
+                return f"{tag} {owner.get('name')!r} "
+    return ""
 
 
 class _CapturedText:
@@ -526,7 +652,13 @@ def _load_erd(name: str) -> tuple[pin.Model, pin.GeometryModel, pin.GeometryMode
     return wrapper.model, wrapper.visual_model, wrapper.collision_model
 
 
-def _lock_joints(model, vis, col, locks, name):
+def _lock_joints(
+    model: pin.Model,
+    vis: pin.GeometryModel | None,
+    col: pin.GeometryModel | None,
+    locks: tuple[str, ...],
+    name: str,
+) -> tuple[pin.Model, pin.GeometryModel | None, pin.GeometryModel | None]:
     ids = []
     for j in locks:
         if not model.existJointName(j):

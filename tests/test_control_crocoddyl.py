@@ -19,6 +19,7 @@ both sides.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -30,7 +31,22 @@ from evtele.control import ILQGSettings, ILQGSolver, QuadraticCost, paper_arm_co
 from evtele.control.benchmarks import crocoddyl_problem
 from evtele.robot import load_robot
 
-crocoddyl = pytest.importorskip("crocoddyl")
+# Crocoddyl is the reference of this module: without it (or when its pieces crash
+# under the pinned pin) the module skips and says why, except in CI (CI=true), where
+# the test extras install it and a missing reference is a failure, not a skip.
+IN_CI = os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+def _skip_or_fail(why: str) -> None:
+    if IN_CI:
+        pytest.fail(f"CI=true: {why}", pytrace=False)
+    pytest.skip(why, allow_module_level=True)
+
+
+try:
+    import crocoddyl
+except ImportError as _err:  # pragma: no cover - the test extras install it
+    _skip_or_fail(f"crocoddyl does not import ({_err}); pip install -e '.[test]'")
 
 _SMOKE = r"""
 import numpy as np, crocoddyl, example_robot_data as erd
@@ -59,7 +75,7 @@ def _crocoddyl_pieces_run() -> None:
         [sys.executable, "-c", _SMOKE], capture_output=True, text=True, timeout=120
     )
     if proc.returncode != 0 or "ok" not in proc.stdout:
-        pytest.skip(
+        _skip_or_fail(
             f"crocoddyl pieces do not run here (rc={proc.returncode}): {proc.stderr[-300:]}"
         )
 
@@ -93,8 +109,11 @@ def test_crocoddyl_dynamics_vs_ours() -> None:
     np.testing.assert_allclose(pin.rnea(robot.model, pdata, q, v, a_ours), u, atol=1e-9)
     residual = pin.rnea(robot.model, pdata, q, v, a_croc) - u
     gravity = robot.gravity_torque(q)
-    if not np.allclose(residual, 0.0, atol=1e-8):
-        np.testing.assert_allclose(residual, gravity, atol=1e-8)  # the known discrepancy
+    # The known discrepancy of the pinned pair (constraints.txt): Crocoddyl's
+    # accelerations lack exactly g(q). A release that fixes it fails here, and the
+    # module docstring and the UR5 comparison (gravity zeroed) must be revisited.
+    assert np.linalg.norm(gravity) > 1.0
+    np.testing.assert_allclose(residual, gravity, atol=1e-8)
     robot.model.gravity = pin.Motion.Zero()
     dam2 = crocoddyl.DifferentialActionModelFreeFwdDynamics(
         crocoddyl.StateMultibody(robot.model),

@@ -88,11 +88,16 @@ def test_episode_is_reproduced_from_its_seed():
     assert not np.array_equal(a["x_true"], c["x_true"])
 
 
-def test_estimated_control_law_runs_and_keeps_fact1():
-    task = short_arm_task(control_law="estimated")
-    res = run_episode(task, 0)
-    assert res.summary["fact1_ok"]
-    assert res.summary["control_law"] == "estimated"
+def test_estimated_control_law_applies_the_policy_at_the_estimate():
+    """(20) u_k = pi~(k, x_hat_k) against (19) u_k = pi~(k, x_check_k): with periodic
+    estimates x_check_k = x_hat_k and the two laws apply the same inputs; with events
+    the prediction lags the estimate between messages and the inputs differ."""
+    for delta_est, same in ((0.0, True), (10.0, False)):
+        pred = run_episode(short_arm_task(delta_est=delta_est), 0)
+        est = run_episode(short_arm_task(delta_est=delta_est, control_law="estimated"), 0)
+        assert est.summary["control_law"] == "estimated"
+        assert np.array_equal(pred.arrays["u"], est.arrays["u"]) is same, delta_est
+        assert est.summary["fact1_ok"] and est.summary["predictors_agree"]
 
 
 @pytest.mark.slow

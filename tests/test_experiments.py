@@ -424,8 +424,9 @@ def test_reproduce_writes_every_figure_and_the_csv_equals_the_plot(tmp_path, tas
     report = (tmp_path / "report.md").read_text()
     assert "| Fig. 7, Sec. IV-D: R_est at δ_est = 2 | 0.19 |" in report
     assert "short-horizon" not in report  # the task was given as is
-    assert all(c.verdict in ("PASS", "DIFFERS") for c in res.checks)
-    assert all(c.ok for c in res.checks if c.statement.startswith("Fact"))
+    assert all(c.verdict == ("PASS" if c.ok else "DIFFERS") for c in res.checks)
+    bounds = [c for c in res.checks if c.kind == "bound"]
+    assert len(bounds) == 4 and all(c.ok for c in bounds)  # Facts 1, 2: P and d each
     # a second call reuses every episode
     again = reproduce(
         runs=3, out_dir=tmp_path, jobs=1, task=task, progress=False, episode_fn=fake_episode

@@ -146,7 +146,8 @@ def test_reproduce_in_test_size_produces_every_figure_and_the_report(reproduced)
     assert "short-horizon variant" in report
     assert report.count("**PASS**") + report.count("**DIFFERS**") == len(res.checks)
     # the bounds hold with real episodes, and delta_est = 0 is full communication
-    assert all(c.ok for c in res.checks if c.statement.startswith("Fact")), report
+    bounds = [c for c in res.checks if c.kind == "bound"]
+    assert len(bounds) == 4 and all(c.ok for c in bounds), report
     f7 = read_csv(out / "fig7.csv")
     assert f7[0]["delta_est"] == 0.0 and f7[0]["R_est_mean"] == 1.0 and f7[0]["P_est_mean"] == 0.0
     rows = read_csv(out / "results.csv")

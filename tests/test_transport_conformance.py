@@ -132,13 +132,16 @@ def test_arm_and_ur5_sizes(kind: str, fmt: str) -> None:
         robot, operator = link.endpoint("robot"), link.endpoint("operator")
         for name, (M, nu, nx) in SIZES.items():
             est_sent = robot.send(_estimate(rng, nx, step=3))
-            pol_sent = operator.send(_policy(rng, M, nu, nx, k0=3))
+            pol = _policy(rng, M, nu, nx, k0=3)
+            pol_sent = operator.send(pol)
             link.sync(timeout_s=60)
             assert operator.receive() == [est_sent], name
             assert robot.receive() == [pol_sent], name
             assert link.records[-1].payload_bytes == Codec(fmt).encoded_size(pol_sent)  # type: ignore[arg-type]
-        if fmt == "float64":
-            assert pol_sent == PolicyMsg(pol_sent.k0, pol_sent.F, pol_sent.r)
+            # send() returns the message as the receiver decodes it: float64 carries the
+            # policy exactly, float32 rounds it (to float32 precision, no worse)
+            assert (pol_sent == pol) is (fmt == "float64"), name
+            np.testing.assert_allclose(pol_sent.F, pol.F, rtol=1e-6, atol=1e-30)
         stats = link.stats()
         assert stats["rejected"] == 0
         assert stats["frames_ctrl"] == sum(r.frames for r in link.records if r.kind == "ctrl")

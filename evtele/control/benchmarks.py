@@ -131,5 +131,6 @@ def replanning_episode(
             j_old = controller.cost_of(applied, k, x) if applied is not None else np.inf
             if abs(j_new - j_old) >= delta_ctrl:
                 applied = new
+        assert applied is not None  # the first decision always applies (j_old = inf)
         x = robot.step(x, applied(k, x)) + rng.normal(0.0, noise_std, robot.nx)
     return x

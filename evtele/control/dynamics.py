@@ -35,9 +35,14 @@ __all__ = ["DynamicsModel", "TrajectoryDynamics", "trajectory_dynamics"]
 class DynamicsModel(Protocol):
     """What the controller needs from a robot (see ``docs/CONTRACTS.md``)."""
 
-    nx: int
-    nu: int
-    ts_s: float
+    @property
+    def nx(self) -> int: ...
+
+    @property
+    def nu(self) -> int: ...
+
+    @property
+    def ts_s(self) -> float: ...
 
     @property
     def u_min(self) -> np.ndarray: ...

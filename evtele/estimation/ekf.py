@@ -36,13 +36,17 @@ class ExtendedKalmanFilter(Estimator):
             None if measurement is None or R is None else as_schedule(R, measurement.ny)
         )
 
-    def _predict(self, mean, cov, u, k):
+    def _predict(
+        self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         x_next, Fx, _ = self.robot.step_derivatives(mean, u)
         cov_new = np.empty_like(cov)
         propagate_cov(Fx, np.ascontiguousarray(cov), np.ascontiguousarray(self.Q.cov(k)), cov_new)
         return x_next, cov_new
 
-    def _update(self, mean, cov, y, k):
+    def _update(
+        self, mean: np.ndarray, cov: np.ndarray, y: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         if self.measurement is None or self.R is None:
             raise ConfigError("this EKF was built with measurement=None; it can only predict")
         H = self.measurement.jacobian(mean)

@@ -19,7 +19,14 @@ class KalmanFilter(Estimator):
     matrix, a :class:`NoiseSchedule` or a callable ``k -> matrix``.
     """
 
-    def __init__(self, A, B, C, Q, R) -> None:
+    def __init__(
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        C: np.ndarray,
+        Q: NoiseSchedule | np.ndarray,
+        R: NoiseSchedule | np.ndarray,
+    ) -> None:
         self.A = np.atleast_2d(np.asarray(A, dtype=float))
         self.B = np.atleast_2d(np.asarray(B, dtype=float))
         self.C = np.atleast_2d(np.asarray(C, dtype=float))
@@ -34,10 +41,14 @@ class KalmanFilter(Estimator):
         self.Q: NoiseSchedule = as_schedule(Q, nx)
         self.R: NoiseSchedule = as_schedule(R, self.C.shape[0])
 
-    def _predict(self, mean, cov, u, k):
+    def _predict(
+        self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         mean_new = self.A @ mean + self.B @ u
         cov_new = self.A @ cov @ self.A.T + self.Q.cov(k)
         return mean_new, 0.5 * (cov_new + cov_new.T)
 
-    def _update(self, mean, cov, y, k):
+    def _update(
+        self, mean: np.ndarray, cov: np.ndarray, y: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         return joseph_update(mean, cov, y - self.C @ mean, self.C, self.R.cov(k))

@@ -57,6 +57,9 @@ class PiecewiseNoise(NoiseSchedule):
 
     base: np.ndarray
     windows: Sequence[tuple[int, int, float]] = field(default_factory=tuple)
+    _cache: dict[float, np.ndarray] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         b = ConstantNoise(self.base).matrix

@@ -22,6 +22,12 @@ __all__ = ["Check", "PAPER_TOLERANCE", "paper_checks", "render_report"]
 PAPER_TOLERANCE = 0.25
 
 
+#: Kinds of check: ``"bound"`` -- Fact 1 or 2, guaranteed by construction, so a failure
+#: is a fault of the code (``evtele reproduce`` exits 1); ``"paper"`` -- a number or a
+#: claim of the paper's Sec. IV that a faithful reproduction should meet.
+CHECK_KINDS = ("bound", "paper")
+
+
 @dataclass(frozen=True)
 class Check:
     """One row of the report's table."""
@@ -31,6 +37,11 @@ class Check:
     measured: str  # what we measured
     ok: bool
     criterion: str
+    kind: str = "paper"  # one of CHECK_KINDS; decides what fails the run, not the wording
+
+    def __post_init__(self) -> None:
+        if self.kind not in CHECK_KINDS:
+            raise ValueError(f"check kind {self.kind!r} is not one of {CHECK_KINDS}")
 
     @property
     def verdict(self) -> str:
@@ -66,8 +77,10 @@ def paper_checks(
     ``window_labels`` = (before, during, after the high-noise window)."""
     checks: list[Check] = []
 
-    def add(statement: str, paper: str, measured: str, ok: bool, criterion: str) -> None:
-        checks.append(Check(statement, paper, measured, bool(ok), criterion))
+    def add(
+        statement: str, paper: str, measured: str, ok: bool, criterion: str, kind: str = "paper"
+    ) -> None:
+        checks.append(Check(statement, paper, measured, bool(ok), criterion, kind))
 
     near = "within 25 % or 3 s.e."
     r2 = _row(fig7, "delta_est", 2.0)
@@ -102,6 +115,7 @@ def paper_checks(
             f"largest {P}/{delta} = " + _ratio(rows, f"{P}_mean", f"delta_{x}"),
             all(r[f"{P}_mean"] <= r[f"delta_{x}"] for r in rows),
             "every point",
+            "bound",
         )
         add(
             f"Fact {fact} ({eq}): {d} ≤ {delta} at every {unit} of every run",
@@ -109,6 +123,7 @@ def paper_checks(
             f"largest {d}/{delta} = " + _ratio(rows, f"max_{d}", f"delta_{x}"),
             all(r[f"max_{d}"] <= r[f"delta_{x}"] for r in rows),
             f"every {unit}",
+            "bound",
         )
         Rs = [r[f"{R}_mean"] for r in sorted(rows, key=lambda r: r[f"delta_{x}"])]
         add(

@@ -423,7 +423,8 @@ def reproduce_main(args) -> int:
     for c in res.checks:
         print(f"  {c.verdict:<8} {c.statement:<{w}}  {c.measured}")
     print(f"  report: {res.files['report']}")
-    facts_ok = all(c.ok for c in res.checks if c.statement.startswith("Fact"))
+    bounds = [c for c in res.checks if c.kind == "bound"]
+    facts_ok = bool(bounds) and all(c.ok for c in bounds)  # no bound checked: not a pass
     if not facts_ok:
         print("evtele: a bound of Fact 1 or Fact 2 failed; see the report", file=sys.stderr)
     return 0 if facts_ok else 1

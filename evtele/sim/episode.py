@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from evtele.divergence import make_divergence
+from evtele.errors import EvteleError
 from evtele.estimation.belief import Gaussian
 from evtele.estimation.ekf import ExtendedKalmanFilter
 from evtele.estimation.noise import ConstantNoise, PiecewiseNoise
@@ -613,10 +614,17 @@ def write_episode(res: EpisodeResult, out_dir: str | Path, *, transport=None) ->
     """Write ``episode.npz`` and ``summary.json`` (and transport artifacts) atomically."""
     import io
 
+    from evtele.sim.record import check_arrays
+
+    # evtele/sim/record.py defines the arrays; tests/test_record.py checks that a real
+    # episode writes every one of them
+    problems = check_arrays(res.arrays, missing_ok=True)
+    if problems:
+        raise EvteleError(f"episode record: {problems[0]} (see evtele/sim/record.py)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **res.arrays)
+    np.savez_compressed(buf, **res.arrays)  # type: ignore[arg-type]  # numpy's stub
     atomic_write_bytes(out / "episode.npz", buf.getvalue())
     if transport is not None and hasattr(transport, "write_artifacts"):
         transport.write_artifacts(out)

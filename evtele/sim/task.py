@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -36,6 +37,8 @@ __all__ = [
     "task_keys",
     "default_task",
     "find_tasks",
+    "check_within_limits",
+    "episode_log_bytes",
     "SCHEMA",
 ]
 
@@ -258,8 +261,20 @@ def _expand(src: str, key: str, vec: tuple[float, ...], n: int) -> tuple[float, 
 
 def _validate_numbers(t: Task, src: str) -> None:
     for key, v in (("triggers.delta_est", t.delta_est), ("triggers.delta_ctrl", t.delta_ctrl)):
-        if not (v >= 0) or math.isnan(v):
-            raise _err(src, key, f"must be >= 0 (0 means periodic), got {v}")
+        if not (v >= 0) or not math.isfinite(v):
+            raise _err(src, key, f"must be a finite number >= 0 (0 means periodic), got {v}")
+    for key, vec in (("scenario.x0", t.x0), ("scenario.x_goal", t.x_goal)):
+        bad = [v for v in vec if not math.isfinite(v)]
+        if bad:
+            raise _err(src, key, f"must be finite numbers, got {bad[0]}")
+    if t.u_max is not None:
+        bad = [v for v in t.u_max if not (v > 0)]  # inf = no limit
+        if bad:
+            raise _err(src, "robot.u_max", f"must be > 0 (inf for no limit), got {bad[0]}")
+    for key, v in t.solver.items():
+        lo = 1 if key == "max_iters" else 0
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= lo):
+            raise _err(src, f"solver.{key}", f"must be a finite number >= {lo}, got {v}")
     for key, v in (
         ("robot.ts_s", t.ts_s),
         ("scenario.duration_s", t.duration_s),
@@ -308,9 +323,75 @@ def _validate_numbers(t: Task, src: str) -> None:
             "triggers.divergence",
             f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}",
         )
-    for w in t.noise_windows:
-        if w.end_s < w.start_s or w.scale < 0:
-            raise _err(src, "noise.windows", f"window {w} needs end_s >= start_s and scale >= 0")
+    for i, w in enumerate(t.noise_windows):
+        key = f"noise.windows[{i}]"
+        for name in ("start_s", "end_s", "scale"):
+            v = getattr(w, name)
+            if not math.isfinite(v) or v < 0:
+                raise _err(src, f"{key}.{name}", f"must be a finite number >= 0, got {v}")
+        if w.end_s < w.start_s:
+            raise _err(src, key, f"end_s={w.end_s} is before start_s={w.start_s}")
+    _check_memory(t, src)
+
+
+#: Share of the available memory an episode's log may take.
+MEMORY_SHARE = 0.5
+
+
+def episode_log_bytes(t: Task) -> int:
+    """Bytes of the arrays :func:`~evtele.sim.episode.run_closed_loop` allocates for ``t``:
+    per step two ``[nx, nx]`` covariances, five state-sized rows, input and measurement."""
+    nx = len(t.x0)
+    nu = max(1, nx // 2)
+    ny = len(t.measurement_std)
+    per_step = 8 * (2 * nx * nx + 5 * nx + nu + ny + 8)
+    return int(t.n_steps * per_step)
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _check_memory(t: Task, src: str) -> None:
+    need = episode_log_bytes(t)
+    avail = _available_memory()
+    if avail is not None and need > MEMORY_SHARE * avail:
+        longest = t.duration_s * MEMORY_SHARE * avail / need
+        raise _err(
+            src,
+            "scenario.duration_s",
+            f"{t.duration_s:g} s ({t.n_steps} steps) needs {need / 1e9:.3g} GB for the episode "
+            f"log, more than half of the {avail / 1e9:.3g} GB available; use at most "
+            f"{longest:.4g} s",
+        )
+
+
+def check_within_limits(t: Task, robot: RobotModel, src: str) -> None:
+    """Start and goal positions inside the robot's URDF joint limits (where it has any)."""
+    lo, hi = robot.position_limits()
+    names = robot.joint_names_q()
+    for key, vec in (("scenario.x0", t.x0), ("scenario.x_goal", t.x_goal)):
+        q = np.asarray(vec[: robot.nq], dtype=float)
+        tol = 1e-9 * np.maximum(1.0, np.abs(q))
+        out = np.flatnonzero((q < lo - tol) | (q > hi + tol))
+        if out.size:
+            i = int(out[0])
+            raise _err(
+                src,
+                key,
+                f"joint {names[i]!r} = {q[i]:g} is outside its URDF limits "
+                f"[{lo[i]:g}, {hi[i]:g}]; choose a position inside them",
+            )
 
 
 def _link_settings(src: str, v: dict[str, Any]) -> LinkSettings | None:
@@ -366,7 +447,13 @@ def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> T
             f"task file {src!r} does not exist; run 'evtele robots' to list the shipped tasks"
         )
     try:
-        raw = tomllib.loads(p.read_text())
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"task {src}: not UTF-8 text (byte {err.start}: {err.reason}); save it as UTF-8"
+        ) from err
+    except OSError as err:
+        raise ConfigError(f"task {src}: cannot be read ({err.strerror}); check the file") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"task {src}: not valid TOML ({err}); fix the syntax") from err
     if overrides:
@@ -416,6 +503,7 @@ def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> T
         source=src,
     )
     _validate_numbers(t, src)
+    check_within_limits(t, robot, src)
     return t
 
 

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from evtele.errors import EvteleError
+from evtele.sim.record import check_arrays
 
 __all__ = ["EpisodeFileError", "EpisodeLog", "load_episode"]
 
@@ -163,28 +164,11 @@ def _check_shapes(log: EpisodeLog, src: Path) -> None:
     K = log.n_steps
     if K == 0 or log.x_hat.ndim != 2:
         raise EpisodeFileError(f"{str(src)!r}: empty episode or x_hat is not [K, nx]")
-    nx = log.nx
-    want = {
-        "x_true": (K + 1, nx),
-        "x_hat": (K, nx),
-        "x_check": (K, nx),
-        "gamma_est": (K,),
-        "d_est_trigger": (K,),
-        "x_goal": (nx,),
-    }
+    arrays = {k: getattr(log, k) for k in _NEEDED}
+    problems = check_arrays(arrays, _NEEDED)  # shapes from evtele/sim/record.py
+    if problems:
+        raise EpisodeFileError(f"{str(src)!r}: {problems[0]}")
     C = log.ctrl_steps.shape[0]
-    want.update({"gamma_ctrl": (C,), "d_ctrl_trigger": (C,)})
-    for name, shape in want.items():
-        got = getattr(log, name).shape
-        if got != shape:
-            raise EpisodeFileError(
-                f"{str(src)!r}: array {name!r} has shape {got}, expected {shape} "
-                f"(K={K} steps, nx={nx}, C={C} decision steps)"
-            )
-    if log.u.ndim != 2 or log.u.shape[0] != K:
-        raise EpisodeFileError(
-            f"{str(src)!r}: array 'u' has shape {log.u.shape}, expected [K={K}, nu]"
-        )
     if C and (log.ctrl_steps.min() < 0 or log.ctrl_steps.max() >= K):
         raise EpisodeFileError(f"{str(src)!r}: ctrl_steps must lie in 0..{K - 1}")
     if not (log.ts_s > 0):

@@ -20,7 +20,7 @@ uses matplotlib's Agg canvas directly; pyplot is never imported.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,16 +46,17 @@ THRESHOLD_COLOR = "red"
 
 def _joint_colors(n: int) -> list[str | tuple[float, float, float]]:
     # the paper: joint 1 black, joint 2 grey; more joints get more shades
+    colors: list[str | tuple[float, float, float]] = ["black", "0.55"]
     if n <= 2:
-        return ["black", "0.55"][:n]
-    return [(g, g, g) for g in np.linspace(0.0, 0.7, n)]
+        return colors[:n]
+    return [(float(g), float(g), float(g)) for g in np.linspace(0.0, 0.7, n)]
 
 
 def _signal_panel(
     ax: Axes, t: np.ndarray, d: np.ndarray, delta: float | None, *, marker: str | None
 ) -> None:
     finite = np.isfinite(d)
-    style = {"color": "black", "lw": 0.9}
+    style: dict[str, Any] = {"color": "black", "lw": 0.9}
     if marker:
         ax.plot(t[finite], d[finite], marker=marker, ms=3.5, ls="-", **style)
     else:

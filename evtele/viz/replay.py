@@ -1,4 +1,4 @@
-"""Self-contained HTML replay of an episode (``evtele replay DIR --html FILE``).
+"""Self-contained HTML replay of an episode (``evtele replay DIR [--html FILE]``).
 
 The scene of :mod:`evtele.viz.scene` is built in a localhost-only meshcat
 server, the episode becomes one meshcat :class:`~meshcat.animation.Animation`,
