@@ -59,6 +59,26 @@ def euler_post(t, xs, us, F, r, lohi, dt, clip, ddq):  # pragma: no cover - comp
 
 
 @njit(cache=True)
+def euler_post_gap(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c):  # pragma: no cover
+    """:func:`euler_post` with a gap kept open: ``x_{t+1} = f(x_t, u_t) - c gaps[t+1]``.
+
+    The forward pass of the multiple-shooting (feasibility-driven) variant:
+    with step size ``alpha`` the gaps shrink to ``c = 1 - alpha`` times theirs.
+    """
+    nx = xs.shape[1]
+    nv = ddq.shape[0]
+    nq = nx - nv
+    for i in range(nv):
+        xs[t + 1, nq + i] = xs[t, nq + i] + dt * ddq[i]
+    for i in range(nq):
+        xs[t + 1, i] = xs[t, i] + dt * xs[t + 1, nq + i]
+    for i in range(nx):
+        xs[t + 1, i] -= c * gaps[t + 1, i]
+    if t + 1 < us.shape[0]:
+        affine_input(t + 1, xs, us, F, r, lohi, clip)
+
+
+@njit(cache=True)
 def euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu):  # pragma: no cover - compiled
     """``Fx[t]``, ``Fu[t]`` of semi-implicit Euler from the ABA derivatives.
 
@@ -74,6 +94,26 @@ def euler_post_jac(
     """:func:`euler_jacobians` at knot ``t`` then :func:`euler_post` (one call per knot)."""
     euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
     euler_post(t, xs, us, F, r, lohi, dt, clip, ddq)
+
+
+@njit(cache=True)
+def euler_post_jac_gap(
+    t, xs, us, F, r, lohi, dt, clip, ddq, da_dq, da_dv, minv, Fx, Fu, gaps, c
+):  # pragma: no cover - compiled
+    """:func:`euler_jacobians` at knot ``t`` then :func:`euler_post_gap`."""
+    euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
+    euler_post_gap(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c)
+
+
+@njit(cache=True)
+def add_gap_term(t, Vx, Vxx, gaps):  # pragma: no cover - compiled
+    """``Vx[t] += Vxx[t] gaps[t]``: the value gradient at the far side of a gap (FDDP)."""
+    nx = Vx.shape[1]
+    for a in range(nx):
+        s = 0.0
+        for b in range(nx):
+            s += Vxx[t, a, b] * gaps[t, b]
+        Vx[t, a] += s
 
 
 @njit(cache=True)
@@ -237,6 +277,12 @@ def backward_sweep(
     VB,
     col,
     dV,
+    gaps,
+    has_gaps,
+    box,
+    clamped,
+    kkt_tol,
+    nbox,
 ):  # pragma: no cover - compiled
     """Riccati recursion of iLQG from knot ``t_start`` down to 0 (eq. (10)'s ``F_k``).
 
@@ -248,6 +294,19 @@ def backward_sweep(
     that knot's ``Q`` terms in the scratch buffers, for the caller to solve
     the box QP. ``(SWEEP_NOT_PD, t)``: ``Quu + mu I`` is not positive
     definite at ``t``. ``(SWEEP_DONE, -1)``: all knots done.
+
+    Where the step leaves the box, the knot's box QP is first tried here
+    without ProxSuite (:func:`box_clamped_step`: clamp, fix the clamped
+    controls on their bounds, solve the free ones exactly); when that point
+    satisfies the KKT conditions of the scaled QP to ``kkt_tol`` (the test
+    :class:`~evtele.control.boxqp.BoxQP` applies to ProxSuite's answer) it is
+    the QP's minimiser and the sweep goes on. Only otherwise does it stop for
+    ProxSuite. ``box [3 nu + 10, nu]``, ``clamped [nu]``: scratch; ``nbox[0]``
+    counts the knots solved that way.
+
+    ``has_gaps``: the nominal is a multiple-shooting one with
+    ``gaps[t] = f(x_{t-1}, u_{t-1}) - x_t``; each ``Vx[t]`` then gets
+    ``Vxx[t] gaps[t]`` (FDDP's backward pass). ``Vx[T]`` is the caller's.
     """
     nu = Qu.shape[0]
     for t in range(t_start, -1, -1):
@@ -261,12 +320,65 @@ def backward_sweep(
         _chol_solve_neg(L, Qu, k[t])
         _chol_solve_neg_mat(L, Qux, K[t], col)
         if has_limits:
+            out = False
             for i in range(nu):
                 ui = us[t, i] + k[t, i]
                 if ui < lohi[0, i] or ui > lohi[1, i]:
+                    out = True
+            if out:
+                if not box_clamped_step(t, Hreg, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):
                     return SWEEP_NEEDS_QP, t
+                nbox[0] += 1
         finish_knot(t, k, K, Qx, Qu, Qxx, Quu, Qux, Vx, Vxx, dV, xreg)
+        if has_gaps:
+            add_gap_term(t, Vx, Vxx, gaps)
     return SWEEP_DONE, -1
+
+
+@njit(cache=True)
+def box_clamped_step(t, H, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):  # pragma: no cover
+    """The box QP of knot ``t`` from its clamped unconstrained step, if that is optimal.
+
+    ``k[t]`` holds the unconstrained step. Scales the QP as
+    :func:`box_scale` does, clips the step into the box, then
+    :func:`box_polish` (clamped set, exact free solve). If the KKT residual of
+    the result is at most ``kkt_tol`` it writes ``k[t]`` and the free-control
+    gain ``K[t]`` (:func:`free_gain`) and returns True; else False (``k[t]``
+    and ``K[t]`` are then garbage: the caller solves the QP).
+    """
+    nu = Qu.shape[0]
+    nx = Qux.shape[1]
+    Hs = box[0:nu]
+    Hf = box[nu : 2 * nu]
+    Lf = box[2 * nu : 3 * nu]
+    V = box[3 * nu :]
+    gs, lo_s, hi_s, D, y, yp, lo, hi = V[0], V[1], V[2], V[3], V[4], V[5], V[6], V[7]
+    colb, rhs = V[8], V[9]
+    for i in range(nu):
+        lo[i] = lohi[0, i] - us[t, i]
+        hi[i] = lohi[1, i] - us[t, i]
+    if not box_scale(H, Qu, lo, hi, Hs, gs, lo_s, hi_s, D):
+        return False
+    for i in range(nu):
+        v = k[t, i] / D[i]
+        if v < lo_s[i]:
+            v = lo_s[i]
+        elif v > hi_s[i]:
+            v = hi_s[i]
+        y[i] = v
+    kkt, _ = box_polish(Hs, gs, lo_s, hi_s, y, clamped, yp, Hf, Lf, colb, rhs)
+    if not (kkt <= kkt_tol):
+        return False
+    box_unscale(y, D, lo, hi, lo_s, clamped, k[t])
+    for c in range(nx):
+        for i in range(nu):
+            rhs[i] = Qux[i, c]
+            yp[i] = 0.0
+        if not _free_solve(H, clamped, rhs, yp, Hf, Lf, colb):
+            return False
+        for i in range(nu):
+            K[t, i, c] = 0.0 if clamped[i] else -yp[i]
+    return True
 
 
 @njit(cache=True)

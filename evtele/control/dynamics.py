@@ -147,19 +147,26 @@ class TrajectoryDynamics:
         us: np.ndarray,
         Fx: np.ndarray | None = None,
         Fu: np.ndarray | None = None,
+        gaps: np.ndarray | None = None,
+        gap_scale: float = 0.0,
     ) -> bool:
         """Closed-loop rollout ``u_t = clip(F[t] x_t + r[t])``, ``x_{t+1} = f(x_t, u_t)``.
 
         ``x0 [nx]``; ``F [T, nu, nx]``, ``r [T, nu]``; outputs ``xs [T+1, nx]``,
         ``us [T, nu]`` and, if given, ``Fx [T, nx, nx]``, ``Fu [T, nx, nu]`` (the
         Jacobians at ``(xs[t], us[t])``). All arrays C-contiguous float64.
-        Returns False if the trajectory left the finite numbers (diverged).
+        With ``gaps [T+1, nx]`` the rollout keeps a fraction of them open,
+        ``x_{t+1} = f(x_t, u_t) - gap_scale * gaps[t+1]`` (the forward pass of
+        multiple shooting, FDDP). Returns False if the trajectory left the
+        finite numbers (diverged).
         """
         T = us.shape[0]
         xs[0] = x0
         clip = self.has_limits
         if T == 0:
             return bool(np.all(np.isfinite(xs[0])))
+        if gaps is not None and gap_scale != 0.0:
+            return self._rollout_gaps(F, r, xs, us, Fx, Fu, gaps, float(gap_scale))
         if not self.fast:
             return self._rollout_generic(F, r, xs, us, Fx, Fu)
         kern.affine_input(0, xs, us, F, r, self.lohi, clip)
@@ -178,6 +185,67 @@ class TrajectoryDynamics:
                 cad(m, d, qv[t], vv[t], uv[t])
                 post_jac(t, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu)
         return bool(np.all(np.isfinite(xs[T])))
+
+    def _rollout_gaps(
+        self,
+        F: np.ndarray,
+        r: np.ndarray,
+        xs: np.ndarray,
+        us: np.ndarray,
+        Fx: np.ndarray | None,
+        Fu: np.ndarray | None,
+        gaps: np.ndarray,
+        c: float,
+    ) -> bool:
+        """:meth:`rollout` with ``x_{t+1} = f(x_t, u_t) - c gaps[t+1]``."""
+        T = us.shape[0]
+        clip = self.has_limits
+        if not self.fast:
+            robot, lo, hi = self.robot, self.lohi[0], self.lohi[1]
+            with np.errstate(all="ignore"):
+                for t in range(T):
+                    u = F[t] @ xs[t] + r[t]
+                    if clip:
+                        u = np.minimum(np.maximum(u, lo), hi)
+                    us[t] = u
+                    if Fx is None or Fu is None:
+                        xn = robot.step(xs[t], us[t])
+                    else:
+                        xn, Fx[t], Fu[t] = robot.step_derivatives(xs[t], us[t])
+                    xs[t + 1] = xn - c * gaps[t + 1]
+                    if not np.all(np.isfinite(xs[t + 1])):
+                        xs[t + 1 :] = np.nan
+                        return False
+            return True
+        kern.affine_input(0, xs, us, F, r, self.lohi, clip)
+        qv, vv, uv = self._views(xs, us)
+        m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
+        ddq = self._ddq
+        if Fx is None or Fu is None:
+            aba, post = pin.aba, kern.euler_post_gap
+            for t in range(T):
+                aba(m, d, qv[t], vv[t], uv[t])
+                post(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c)
+        else:
+            cad, post_jac = pin.computeABADerivatives, kern.euler_post_jac_gap
+            dq, dv, minv = self._da_dq, self._da_dv, self._minv
+            for t in range(T):
+                cad(m, d, qv[t], vv[t], uv[t])
+                post_jac(t, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu, gaps, c)
+        return bool(np.all(np.isfinite(xs[T])))
+
+    def defects(self, xs: np.ndarray, us: np.ndarray, gaps: np.ndarray) -> bool:
+        """``gaps[t+1] = f(xs[t], us[t]) - xs[t+1]``, ``gaps[0] = 0`` (a multiple-shooting guess).
+
+        ``xs [T+1, nx]``, ``us [T, nu]``, ``gaps [T+1, nx]``. Returns False if a
+        step leaves the finite numbers.
+        """
+        gaps[0] = 0.0
+        robot = self.robot
+        with np.errstate(all="ignore"):
+            for t in range(us.shape[0]):
+                gaps[t + 1] = robot.step(xs[t], us[t]) - xs[t + 1]
+        return bool(np.all(np.isfinite(gaps)))
 
     def _rollout_generic(
         self,

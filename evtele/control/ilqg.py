@@ -54,7 +54,7 @@ from evtele.control.dynamics import DynamicsModel, TrajectoryDynamics
 from evtele.control.policies import AffinePolicy, Policy
 from evtele.errors import ConfigError, DimensionError, SolverError
 
-__all__ = ["ILQGSettings", "ILQGTimings", "ILQGResult", "ILQGSolver"]
+__all__ = ["ILQGSettings", "ILQGTimings", "ILQGResult", "ILQGSolver", "RecoveryStep"]
 
 _DEFAULT_ALPHAS = tuple(2.0 ** -np.arange(11))
 
@@ -146,6 +146,22 @@ class ILQGTimings:
 
 
 @dataclass(frozen=True)
+class RecoveryStep:
+    """One step of the recovery chain after a failed replan.
+
+    ``step``: ``"first_solve"``, ``"shorter_line_search"``,
+    ``"more_regularisation"``, ``"gravity_restart"`` or ``"keep_previous"``;
+    ``ok``: it produced the policy; ``reason``: the solver's stopping reason
+    or the error that ended it; ``iterations`` it ran.
+    """
+
+    step: str
+    ok: bool
+    reason: str
+    iterations: int = 0
+
+
+@dataclass(frozen=True)
 class ILQGResult:
     """Outcome of :meth:`ILQGSolver.solve`.
 
@@ -156,7 +172,20 @@ class ILQGResult:
     ``cost_history [iterations+1]``: the cost before the first and after each
     iteration; ``converged`` and ``reason`` (``"gradient"``, ``"cost_change"``,
     ``"max_iterations"``, ``"regularisation_limit"``); ``regularisation``: the
-    final ``mu``; ``qp_solves``: box QPs solved; ``timings``.
+    final ``mu``; ``qp_solves``: box QPs solved (knots where the torque box
+    was active), ``qp_proxsuite`` of them by ProxSuite (at the others the
+    clamped unconstrained step was already optimal); ``timings``.
+
+    ``initial_guess``: ``"rollout"`` (the closed-loop rollout of the warm
+    start, the given inputs or zero torque) or ``"shooting"`` (that rollout
+    diverged, so the solver started from the warm start's nominal trajectory
+    with gaps, the multiple-shooting variant; ``initial_max_gap`` is the
+    largest gap it had to close). ``recovery``: the steps a
+    :class:`~evtele.control.controller.ILQGController` tried when a replan
+    failed, in order (empty when the first solve succeeded);
+    ``replan_failed``: every step failed and the policy is the previous one
+    (or, with none, the gravity-holding one): ``xs``, ``us``, ``cost`` are then
+    that policy's rollout.
     """
 
     policy: AffinePolicy
@@ -171,6 +200,11 @@ class ILQGResult:
     qp_solves: int
     timings: ILQGTimings
     k0: int = 0
+    qp_proxsuite: int = 0
+    initial_guess: str = "rollout"
+    initial_max_gap: float = 0.0
+    recovery: tuple[RecoveryStep, ...] = ()
+    replan_failed: bool = False
 
     @property
     def horizon(self) -> int:
@@ -213,6 +247,10 @@ class _Workspace:
         self.VB = np.zeros((nx, nu))
         self.col = np.zeros(nu)
         self.dV = np.zeros(2)
+        self.gaps = np.zeros((c + 1, nx))  # multiple shooting: f(x_{t-1}, u_{t-1}) - x_t
+        self.box = np.zeros((3 * nu + 10, nu))  # scratch of the compiled box step
+        self.clamped = np.zeros(nu, dtype=np.bool_)
+        self.nbox = np.zeros(1, dtype=np.int64)
 
 
 class ILQGSolver:
@@ -239,6 +277,9 @@ class ILQGSolver:
         self.nx, self.nu = int(robot.nx), int(robot.nu)
         self._ws: _Workspace | None = None
         self._qp: BoxQP | None = None
+        # the KKT tolerance of BoxQP, also applied to the compiled clamped step
+        self._qp_kkt_tol = 1e-9
+        self._n_proxsuite = 0
 
     def _workspace(self, T: int) -> _Workspace:
         if self._ws is None or self._ws.capacity < T:
@@ -254,12 +295,25 @@ class ILQGSolver:
         *,
         warm_start: Policy | None = None,
         us_init: np.ndarray | None = None,
+        warm_trajectory: tuple[np.ndarray, np.ndarray, int] | None = None,
     ) -> ILQGResult:
         """Minimise (9) from ``x0 [nx]`` at step ``k0`` over ``horizon`` input steps.
 
         Initial guess: ``warm_start`` (a policy computed at ``k0' <= k0``, run in
         closed loop from ``x0``; beyond its horizon its last gain is held), else
         ``us_init [horizon, nu]`` open loop, else zero torques.
+
+        If that rollout diverges (or its cost is not finite), the solver starts
+        instead from a trajectory with gaps, the feasibility-driven multiple
+        shooting of FDDP (Mastalli et al. 2020): the states and inputs of
+        ``warm_trajectory = (xs [M+1, nx], us [M, nu], k0')`` (the warm start's
+        nominal, computed at ``k0' <= k0``; its rows from ``k0`` on, the last
+        held) with ``xs[0] = x0``, or without it the initial inputs at the
+        constant state ``x0``. The gaps ``f(x_t, u_t) - x_{t+1}`` enter the
+        backward pass and shrink to ``1 - alpha`` times theirs at each accepted
+        step, so no guess can make the solve diverge. Should gaps be left
+        when the iterations end, the returned nominal is the closed-loop
+        rollout of the final policy (so the policy still reproduces it).
         """
         t_start = time.perf_counter()
         st = self.settings
@@ -299,22 +353,37 @@ class ILQGSolver:
             r0.fill(0.0)
         cur, trial = 0, 1
         xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
+        gaps = ws.gaps[: T + 1]
         t_fw = time.perf_counter()
         ok = td.rollout(
             x0, F0, r0, xs, us, ws.Fx[cur][:T] if fuse else None, ws.Fu[cur][:T] if fuse else None
         )
-        forward_s = time.perf_counter() - t_fw
-        if not ok:
-            raise SolverError("the initial rollout diverged; give a better initial guess")
         jac_current = fuse
-        J = self.cost.total(k0, xs, us)
-        if not np.isfinite(J):
-            raise SolverError(f"the initial trajectory has cost {J}; check the cost and x0")
+        J = np.nan
+        if ok:
+            with np.errstate(over="ignore", invalid="ignore"):
+                J = self.cost.total(k0, xs, us)
+        feasible = True
+        initial_guess, max_gap0 = "rollout", 0.0
+        if not (ok and np.isfinite(J)):
+            self._shooting_guess(x0, T, k0, xs, us, r0, warm_trajectory)
+            if not td.defects(xs, us, gaps):
+                raise SolverError(
+                    "the initial guess diverges even one step at a time; check x0 and the model"
+                )
+            with np.errstate(over="ignore", invalid="ignore"):
+                J = self.cost.total(k0, xs, us)
+            if not np.isfinite(J):
+                raise SolverError(f"the initial trajectory has cost {J}; check the cost and x0")
+            feasible, jac_current = False, False
+            initial_guess, max_gap0 = "shooting", float(np.max(np.abs(gaps)))
+        forward_s = time.perf_counter() - t_fw
         history = [J]
 
         mu = float(st.reg_init)
         derivatives_s = backward_s = qp_s = 0.0
         qp_solves = 0
+        self._n_proxsuite = 0
         iterations = 0
         reason = "max_iterations"
         converged = False
@@ -335,7 +404,7 @@ class ILQGSolver:
             # -------------------------------------------- backward pass
             t0 = time.perf_counter()
             while True:
-                ok, nqp, tq = self._backward(ws, T, mu, st.reg_state, Fx, Fu, d, us)
+                ok, nqp, tq = self._backward(ws, T, mu, st.reg_state, Fx, Fu, d, us, not feasible)
                 qp_solves += nqp
                 qp_s += tq
                 if ok:
@@ -350,13 +419,20 @@ class ILQGSolver:
             gains_current = True
             k, K = ws.k[:T], ws.K[:T]
             grad = float(np.max(np.abs(k) / (1.0 + np.abs(us)), initial=0.0))
-            if grad < st.tol_grad:
+            if grad < st.tol_grad and feasible:
                 reason, converged = "gradient", True
                 break
             if iterations >= st.max_iterations:
                 reason, converged = "max_iterations", False
                 break
             dV1, dV2 = float(ws.dV[0]), float(ws.dV[1])
+            if not feasible:
+                # FDDP's model of the cost change along a step that also closes
+                # the gaps (Mastalli et al. 2020, eqs. 17-18), in our signs.
+                Vx, Vxx = ws.Vx[: T + 1], ws.Vxx[: T + 1]
+                Vxx_f = np.einsum("tij,tj->ti", Vxx, gaps)
+                dg = -dV1 - float(np.einsum("ti,ti->", Vx, gaps))
+                dq = -2.0 * dV2 + float(np.einsum("ti,ti->", Vxx_f, gaps))
             # -------------------------------------------- line search
             t0 = time.perf_counter()
             accepted = None
@@ -366,7 +442,11 @@ class ILQGSolver:
             r_t = ws.r[:T]
             for alpha in alphas:
                 kern.affine_offsets(us, xs[:T], K, k, alpha, r_t)
-                if not td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t):
+                if feasible:
+                    ok = td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t)
+                else:
+                    ok = td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t, gaps, 1.0 - alpha)
+                if not ok:
                     continue
                 # A trial can stay finite but far enough out that its cost
                 # overflows to inf: a rejected step like any other, not a warning.
@@ -374,11 +454,23 @@ class ILQGSolver:
                     J_new = self.cost.total(k0, xs_t, us_t)
                 if not np.isfinite(J_new):
                     continue
-                expected = -(alpha * dV1 + alpha * alpha * dV2)
                 actual = J - J_new
-                if (expected > 0 and actual >= st.accept_ratio * expected) or (
-                    expected <= 0 and actual > 0
-                ):
+                if feasible:
+                    expected = -(alpha * dV1 + alpha * alpha * dV2)
+                    take = (expected > 0 and actual >= st.accept_ratio * expected) or (
+                        expected <= 0 and actual > 0
+                    )
+                else:
+                    dv = -float(np.einsum("ti,ti->", Vxx_f, xs_t - xs))
+                    expected = alpha * (dg + dv) + 0.5 * alpha * alpha * (dq - 2.0 * dv)
+                    # a step that closes gaps may raise the cost: allow twice
+                    # the predicted rise (FDDP's th_acceptnegstep = 2)
+                    take = (
+                        actual >= st.accept_ratio * expected
+                        if expected > 0
+                        else actual >= 2.0 * expected
+                    )
+                if take:
                     accepted = (float(alpha), J_new)
                     break
             forward_s += time.perf_counter() - t0
@@ -397,21 +489,65 @@ class ILQGSolver:
             rel = abs(J - J_new) / max(abs(J), np.finfo(float).tiny)
             J = J_new
             history.append(J)
+            was_feasible = feasible
+            if not feasible:
+                if alpha == 1.0:
+                    feasible = True
+                else:
+                    gaps *= 1.0 - alpha
+                    scale = 1.0 + float(np.max(np.abs(ws.xs[cur][: T + 1])))
+                    feasible = float(np.max(np.abs(gaps))) <= 1e-12 * scale
             if alpha >= st.alpha_large:
                 mu /= st.reg_decrease
                 if mu < st.reg_min:
                     mu = 0.0
             elif alpha <= st.alpha_small:
                 mu = max(mu * st.reg_increase, st.reg_min)
-            if rel < st.tol_cost_rel:
+            if was_feasible and rel < st.tol_cost_rel:
                 reason, converged = "cost_change", True
                 break
 
         xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
-        # The policy's gains: an unregularised backward pass at the returned
-        # nominal (regularisation only if Quu is not positive definite there).
-        t0 = time.perf_counter()
         Fx, Fu = ws.Fx[cur][:T], ws.Fu[cur][:T]
+        if not feasible:
+            # Gaps left: the nominal becomes the closed-loop rollout of the
+            # policy (the last gains about the gapped nominal), so that the
+            # returned policy reproduces its trajectory.
+            t0 = time.perf_counter()
+            if not gains_current:
+                if not jac_current:
+                    td.linearize(xs, us, Fx, Fu)
+                    jac_current = True
+                d = ws.derivs.head(T)
+                self.cost.derivatives_batch(k0, xs, us, d)
+                ok, nqp, tq = self._backward(ws, T, max(mu, st.reg_min), 0.0, Fx, Fu, d, us, True)
+                qp_solves += nqp
+                qp_s += tq
+                if not ok:
+                    raise SolverError("the solve ended with open gaps and no usable gains")
+            K = ws.K[:T]
+            r_f = ws.r[:T]
+            kern.affine_offsets(us, xs[:T], K, ws.k[:T], 0.0, r_f)
+            xs_t, us_t = ws.xs[trial][: T + 1], ws.us[trial][:T]
+            ok = td.rollout(x0, K, r_f, xs_t, us_t, ws.Fx[trial][:T], ws.Fu[trial][:T])
+            if ok:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    J = self.cost.total(k0, xs_t, us_t)
+            if not (ok and np.isfinite(J)):
+                raise SolverError(
+                    f"the gaps of the multiple-shooting start were not closed in {iterations} "
+                    f"iterations and the policy diverges from x0"
+                )
+            cur, trial = trial, cur
+            xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
+            Fx, Fu = ws.Fx[cur][:T], ws.Fu[cur][:T]
+            jac_current, gains_current = True, False
+            history.append(J)
+            converged = False
+            forward_s += time.perf_counter() - t0
+        # The policy's gains: an unregularised backward pass at the returned
+        # nominal trajectory (regularisation only if Quu is not positive definite there).
+        t0 = time.perf_counter()
         if not (gains_current and jac_current):
             if not jac_current:
                 td.linearize(xs, us, Fx, Fu)
@@ -421,7 +557,7 @@ class ILQGSolver:
         t0 = time.perf_counter()
         mu_f = 0.0
         while True:
-            ok, nqp, tq = self._backward(ws, T, mu_f, 0.0, Fx, Fu, ws.derivs.head(T), us)
+            ok, nqp, tq = self._backward(ws, T, mu_f, 0.0, Fx, Fu, ws.derivs.head(T), us, False)
             qp_solves += nqp
             qp_s += tq
             if ok or mu_f > st.reg_max:
@@ -453,7 +589,44 @@ class ILQGSolver:
             qp_solves=qp_solves,
             timings=ILQGTimings(derivatives_s, backward_s, forward_s, qp_s, total_s),
             k0=k0,
+            qp_proxsuite=self._n_proxsuite,
+            initial_guess=initial_guess,
+            initial_max_gap=max_gap0,
         )
+
+    def _shooting_guess(
+        self,
+        x0: np.ndarray,
+        T: int,
+        k0: int,
+        xs: np.ndarray,
+        us: np.ndarray,
+        r0: np.ndarray,
+        warm_trajectory: tuple[np.ndarray, np.ndarray, int] | None,
+    ) -> None:
+        """States and inputs of a multiple-shooting start (see :meth:`solve`), in place."""
+        lo, hi = self.dynamics.lohi
+        if warm_trajectory is not None:
+            xw = np.asarray(warm_trajectory[0], dtype=float)
+            uw = np.asarray(warm_trajectory[1], dtype=float)
+            kw = int(warm_trajectory[2])
+            if xw.ndim != 2 or xw.shape[1] != self.nx or uw.shape != (xw.shape[0] - 1, self.nu):
+                raise DimensionError(
+                    f"warm_trajectory has xs {xw.shape}, us {uw.shape}; expected [M+1, "
+                    f"{self.nx}] and [M, {self.nu}]"
+                )
+            if kw > k0:
+                raise DimensionError(f"warm_trajectory starts at k0={kw}, after the start {k0}")
+            i0 = k0 - kw
+            rows_x = np.minimum(np.arange(i0, i0 + T + 1), xw.shape[0] - 1)
+            rows_u = np.minimum(np.arange(i0, i0 + T), uw.shape[0] - 1)
+            xs[:] = xw[rows_x]
+            us[:] = uw[rows_u]
+        else:
+            xs[:] = x0
+            np.clip(r0, lo, hi, out=us)
+        xs[0] = x0
+        np.clip(us, lo, hi, out=us)
 
     # ------------------------------------------------------------ backward
     def _backward(
@@ -466,13 +639,22 @@ class ILQGSolver:
         Fu: np.ndarray,
         d: StageDerivatives,
         us: np.ndarray,
+        has_gaps: bool = False,
     ) -> tuple[bool, int, float]:
-        """One Riccati sweep with box QPs where needed. Returns ``(ok, qp_solves, qp_time)``."""
+        """One Riccati sweep with box QPs where needed. Returns ``(ok, qp_solves, qp_time)``.
+
+        ``has_gaps``: the nominal has the gaps ``ws.gaps`` (multiple shooting).
+        """
         lohi = self.dynamics.lohi
         has_limits = self.dynamics.has_limits
+        gaps = ws.gaps
         ws.Vx[T] = d.vx
         ws.Vxx[T] = d.vxx
+        if has_gaps:
+            kern.add_gap_term(T, ws.Vx, ws.Vxx, gaps)
         ws.dV[:] = 0.0
+        ws.nbox[0] = 0
+        kkt_tol = self._qp_kkt_tol
         k, K = ws.k[:T], ws.K[:T]
         Vx, Vxx = ws.Vx[: T + 1], ws.Vxx[: T + 1]
         t = T - 1
@@ -507,22 +689,37 @@ class ILQGSolver:
                 ws.VB,
                 ws.col,
                 ws.dV,
+                gaps,
+                has_gaps,
+                ws.box,
+                ws.clamped,
+                kkt_tol,
+                ws.nbox,
             )
             if code == kern.SWEEP_DONE:
                 break
             if code == kern.SWEEP_NOT_PD:
-                return False, nqp, tq
+                return False, nqp + int(ws.nbox[0]), tq
             t0 = time.perf_counter()
             if self._qp is None:
                 self._qp = BoxQP(
                     self.nu, eps_abs=self.settings.qp_eps_abs, max_iter=self.settings.qp_max_iter
                 )
             qp = self._qp
-            qp._solve_inplace(ws.Hreg, ws.Qu, lohi[0] - us[t], lohi[1] - us[t])
+            try:
+                qp._solve_inplace(ws.Hreg, ws.Qu, lohi[0] - us[t], lohi[1] - us[t])
+                qp.free_gain(ws.Hreg, ws.Qux, qp._clamped_buf, K[t])
+            except SolverError:
+                # An ill-conditioned knot QP: treated like a Quu that is not
+                # positive definite, so the caller raises mu (which conditions it).
+                tq += time.perf_counter() - t0
+                return False, nqp + int(ws.nbox[0]), tq
             k[t] = qp._x
-            qp.free_gain(ws.Hreg, ws.Qux, qp._clamped_buf, K[t])
             kern.finish_knot(t, k, K, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, Vx, Vxx, ws.dV, xreg)
+            if has_gaps:
+                kern.add_gap_term(t, ws.Vx, ws.Vxx, gaps)
             tq += time.perf_counter() - t0
             nqp += 1
+            self._n_proxsuite += 1
             t -= 1
-        return True, nqp, tq
+        return True, nqp + int(ws.nbox[0]), tq
