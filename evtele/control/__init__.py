@@ -4,10 +4,15 @@ Public names are re-exported here; see each module for the maths.
 """
 
 from evtele.control.boxqp import BoxQP, BoxQPResult, kkt_residual
-from evtele.control.controller import Controller, ILQGController, LQRController
+from evtele.control.controller import (
+    Controller,
+    ILQGController,
+    LQRController,
+    gravity_hold_policy,
+)
 from evtele.control.costs import Cost, QuadraticCost, StageDerivatives, paper_arm_cost
 from evtele.control.dynamics import DynamicsModel, TrajectoryDynamics, trajectory_dynamics
-from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings
+from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings, RecoveryStep
 from evtele.control.lqr import dare_gain, linearize_at
 from evtele.control.policies import (
     AffinePolicy,
@@ -35,9 +40,11 @@ __all__ = [
     "ILQGSolver",
     "ILQGResult",
     "ILQGTimings",
+    "RecoveryStep",
     "Controller",
     "ILQGController",
     "LQRController",
+    "gravity_hold_policy",
     "dare_gain",
     "linearize_at",
     "BoxQP",

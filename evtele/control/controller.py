@@ -9,24 +9,78 @@ fills :meth:`Controller._design`.
 
 - :class:`ILQGController`: the paper's choice (Sec. IV-B). The horizon is the
   time left, ``M = k_end - k``; each design warm-starts from the previous
-  policy shifted to the new step.
+  policy shifted to the new step. A replan that fails goes through a
+  recovery chain (see the class) and never raises.
 - :class:`LQRController`: constant-gain LQR (eq. (8)) around an equilibrium.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
 from evtele.control.costs import Cost, QuadraticCost
 from evtele.control.dynamics import DynamicsModel
-from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver
+from evtele.control.ilqg import ILQGResult, ILQGSettings, ILQGSolver, ILQGTimings, RecoveryStep
 from evtele.control.lqr import dare_gain, linearize_at
-from evtele.control.policies import AffinePolicy, LQRPolicy, Policy, policy_cost
-from evtele.errors import ConfigError, DimensionError
+from evtele.control.policies import AffinePolicy, LQRPolicy, Policy, policy_cost, rollout_policy
+from evtele.errors import ConfigError, DimensionError, SolverError
 
-__all__ = ["Controller", "ILQGController", "LQRController"]
+__all__ = ["Controller", "ILQGController", "LQRController", "gravity_hold_policy"]
+
+#: The steps of :class:`ILQGController`'s recovery chain, in order.
+RECOVERY_STEPS = (
+    "first_solve",
+    "shorter_line_search",
+    "more_regularisation",
+    "gravity_restart",
+    "keep_previous",
+)
+
+
+def _gravity(robot: Any, q: np.ndarray) -> np.ndarray | None:
+    """``g(q)`` if the robot model has it and it is not zero, else None."""
+    fn = getattr(robot, "gravity_torque", None)
+    if fn is None or getattr(robot, "mass_matrix", None) is None:
+        return None
+    g = np.asarray(fn(q), dtype=float)
+    return g if np.any(np.abs(g) > 1e-9) else None
+
+
+def gravity_hold_policy(
+    robot: Any,
+    x: np.ndarray,
+    k0: int,
+    horizon: int,
+    *,
+    u_ff: np.ndarray | None = None,
+    omega_rad_s: float = 10.0,
+) -> AffinePolicy:
+    """Hold the configuration of ``x``: gravity compensation plus a joint-space PD.
+
+    ``u = u_ff - Kp (q - q_x) - Kd v`` with ``Kp = omega^2 M(q_x)``,
+    ``Kd = 2 omega M(q_x)`` (critically damped at ``omega_rad_s`` about the
+    hold) and ``u_ff [horizon, nu]`` the feedforward (default: ``g(q_x)`` at
+    every step). An open-loop gravity torque alone is no hold: about an
+    unstable equilibrium (an arm standing up, xarm7, z1) a start perturbed by
+    1e-6 falls within the 3 s horizon, and iLQG from that guess ends in a wild
+    local optimum. Requires ``robot.mass_matrix`` and ``robot.gravity_torque``
+    (a :class:`~evtele.robot.RobotModel`, ``nq = nv``).
+    """
+    x = np.asarray(x, dtype=float)
+    nq = int(robot.nq)
+    q = x[:nq]
+    M = np.asarray(robot.mass_matrix(q), dtype=float)
+    Kp, Kd = omega_rad_s**2 * M, 2.0 * omega_rad_s * M
+    F = np.concatenate([-Kp, -Kd], axis=1)
+    if u_ff is None:
+        u_ff = np.tile(np.asarray(robot.gravity_torque(q), dtype=float), (horizon, 1))
+    u_ff = np.asarray(u_ff, dtype=float)
+    r = u_ff + (Kp @ q)[None, :]
+    return AffinePolicy(k0, np.tile(F, (horizon, 1, 1)), r, robot.u_min, robot.u_max)
 
 
 class Controller(ABC):
@@ -71,9 +125,26 @@ class ILQGController(Controller):
     """iLQG design over the remaining horizon ``M = k_end - k`` (Sec. IV-B).
 
     Each :meth:`design` warm-starts from the previous policy (shifted to the new
-    start step and run in closed loop from the new state); ``last_result``
-    holds the solver's :class:`~evtele.control.ilqg.ILQGResult`. Call
-    :meth:`reset` to forget the previous solution.
+    start step and run in closed loop from the new state; should that rollout
+    diverge, the solver starts from the previous nominal trajectory with gaps,
+    its multiple-shooting variant). ``last_result`` holds the solver's
+    :class:`~evtele.control.ilqg.ILQGResult`. Call :meth:`reset` to forget the
+    previous solution.
+
+    First guess: ``us_init`` open loop (the paper's arm: zero torque). For a
+    robot under gravity the guess is instead :func:`gravity_hold_policy` with
+    ``us_init`` as its feedforward, because an open-loop hold falls off an
+    unstable equilibrium.
+
+    **Recovery.** When a solve raises :class:`~evtele.errors.SolverError` or
+    returns a non-finite cost, the design tries, in order: a shorter line
+    search (steps from 1/2 down to 2^-20), more regularisation
+    (``reg_init = reg_min = 1e-3``), a restart from gravity compensation
+    (:func:`gravity_hold_policy` at the current state, no warm start), and
+    finally keeps the previous policy (at the first design, with none, the
+    gravity-holding policy). Every step taken is in
+    ``last_result.recovery``; ``last_result.replan_failed`` says the last one
+    was reached. :meth:`design` never raises a solver failure.
     """
 
     def __init__(
@@ -88,6 +159,7 @@ class ILQGController(Controller):
         self.solver = ILQGSolver(robot, cost, settings)
         self.last_result: ILQGResult | None = None
         self._us_init = None if us_init is None else np.asarray(us_init, dtype=float)
+        self._recovery_solvers: dict[str, ILQGSolver] = {}
 
     @property
     def settings(self) -> ILQGSettings:
@@ -97,11 +169,27 @@ class ILQGController(Controller):
         """Drop the warm start: the next design starts cold."""
         self.last_result = None
 
+    def _recovery_solver(self, step: str) -> ILQGSolver:
+        sv = self._recovery_solvers.get(step)
+        if sv is None:
+            st = self.settings
+            if step == "shorter_line_search":
+                st = replace(st, alphas=tuple(2.0 ** -np.arange(1, 21)))
+            elif step == "more_regularisation":
+                st = replace(st, reg_init=1e-3, reg_min=1e-3, alphas=tuple(2.0 ** -np.arange(21)))
+            sv = ILQGSolver(self.robot, self.cost, st)
+            self._recovery_solvers[step] = sv
+        return sv
+
     def _design(self, k: int, x: np.ndarray) -> AffinePolicy:
         M = self.k_end - k
-        warm = self.last_result.policy if self.last_result is not None else None
-        if warm is not None and warm.k0 > k:
-            warm = None  # a policy from the future cannot seed the past
+        prev = self.last_result
+        if prev is not None and prev.policy.k0 > k:
+            prev = None  # a policy from the future cannot seed the past
+        warm = prev.policy if prev is not None else None
+        warm_traj = None
+        if prev is not None and not prev.replan_failed:
+            warm_traj = (prev.xs, prev.us, prev.k0)
         us_init = None
         if warm is None and self._us_init is not None:
             us_init = self._us_init[k : k + M]
@@ -110,9 +198,97 @@ class ILQGController(Controller):
                     f"us_init covers {self._us_init.shape[0]} steps; it must reach "
                     f"k_end={self.k_end}"
                 )
-        result = self.solver.solve(x, M, k, warm_start=warm, us_init=us_init)
+        first: dict[str, Any] = {"warm_start": warm, "us_init": us_init}
+        g = _gravity(self.robot, x[: getattr(self.robot, "nq", 0)]) if warm is None else None
+        if g is not None:
+            first = {"warm_start": gravity_hold_policy(self.robot, x, k, M, u_ff=us_init)}
+        first["warm_trajectory"] = warm_traj
+        steps: list[RecoveryStep] = []
+        result = self._attempt("first_solve", self.solver, x, M, k, first, steps)
+        if result is None:
+            for name in ("shorter_line_search", "more_regularisation"):
+                result = self._attempt(name, self._recovery_solver(name), x, M, k, first, steps)
+                if result is not None:
+                    break
+        if result is None and _gravity(self.robot, x[: getattr(self.robot, "nq", 0)]) is not None:
+            hold = {"warm_start": gravity_hold_policy(self.robot, x, k, M)}
+            result = self._attempt(
+                "gravity_restart", self._recovery_solver("gravity_restart"), x, M, k, hold, steps
+            )
+        if result is None:
+            result = self._keep_previous(prev, x, k, M, steps)
+        elif len(steps) > 1:
+            result = replace(result, recovery=tuple(steps))
         self.last_result = result
         return result.policy
+
+    def _attempt(
+        self,
+        step: str,
+        solver: ILQGSolver,
+        x: np.ndarray,
+        M: int,
+        k: int,
+        kwargs: dict[str, Any],
+        steps: list[RecoveryStep],
+    ) -> ILQGResult | None:
+        try:
+            res = solver.solve(x, M, k, **kwargs)
+        except SolverError as err:
+            steps.append(RecoveryStep(step, False, str(err).splitlines()[0][:200]))
+            return None
+        if not np.isfinite(res.cost):
+            steps.append(RecoveryStep(step, False, f"cost {res.cost}", res.iterations))
+            return None
+        steps.append(RecoveryStep(step, True, res.reason, res.iterations))
+        return res
+
+    def _keep_previous(
+        self,
+        prev: ILQGResult | None,
+        x: np.ndarray,
+        k: int,
+        M: int,
+        steps: list[RecoveryStep],
+    ) -> ILQGResult:
+        """The last step of the chain: the previous policy (or, with none, a gravity hold)."""
+        if prev is not None:
+            policy: AffinePolicy = prev.policy
+            what = "kept the previous policy"
+        else:
+            u_ff = None
+            if self._us_init is not None:
+                u_ff = self._us_init[k : k + M]
+            if _gravity(self.robot, x[: getattr(self.robot, "nq", 0)]) is not None:
+                policy = gravity_hold_policy(self.robot, x, k, M, u_ff=u_ff)
+            else:
+                r = np.zeros((M, self.robot.nu)) if u_ff is None else np.asarray(u_ff)
+                F = np.zeros((M, self.robot.nu, self.robot.nx))
+                policy = AffinePolicy(k, F, r, self.robot.u_min, self.robot.u_max)
+            what = "no previous policy: a gravity-holding one"
+        steps.append(RecoveryStep("keep_previous", True, what))
+        xs, us = rollout_policy(policy, self.robot, k, x, self.k_end)
+        J = policy_cost(policy, self.robot, self.cost, k, x, self.k_end)
+        for a in (xs, us):
+            a.setflags(write=False)
+        hist = np.array([J])
+        hist.setflags(write=False)
+        return ILQGResult(
+            policy=policy,
+            xs=xs,
+            us=us,
+            cost=float(J),
+            cost_history=hist,
+            iterations=sum(s.iterations for s in steps),
+            converged=False,
+            reason="replan_failed",
+            regularisation=float("nan"),
+            qp_solves=0,
+            timings=ILQGTimings(0.0, 0.0, 0.0, 0.0, 0.0),
+            k0=k,
+            recovery=tuple(steps),
+            replan_failed=True,
+        )
 
     def cost_of(self, policy: Policy, k: int, x: np.ndarray) -> float:
         """``J_pi(k, x)``; for the policy just designed, at its own start, the solver's cost.
@@ -124,6 +300,7 @@ class ILQGController(Controller):
         res = self.last_result
         if (
             res is not None
+            and not res.replan_failed
             and policy is res.policy
             and k == res.k0
             and np.array_equal(np.asarray(x, dtype=float), res.xs[0])
