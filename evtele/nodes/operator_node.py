@@ -70,6 +70,7 @@ class ControlDecision:
     bytes_sent: int  # encoded size of the policy sent (0 if none)
     iterations: int
     k_valid: int = -1  # first step of the policy sent (-1 if none)
+    replan_failed: bool = False  # the replan failed: the robot keeps its policy, nothing sent
 
 
 @dataclass(frozen=True)
@@ -230,8 +231,15 @@ class OperatorNode:
         """Replan from ``x_check_k`` and run the control trigger (16)."""
         x = np.array(self.p_check.mean)
         new = self.controller.design(k, x)
-        k_valid, parts = self._plan(k, new)
+        last_res = getattr(self.controller, "last_result", None)
         k_end = self.k_end if self.k_end is not None else new.k0 + new.horizon
+        if getattr(last_res, "replan_failed", False) and len(self.timeline) > 0:
+            # Every recovery step failed: keep the policy the robot has, send nothing.
+            kept = self._executed(self.timeline, k, k_end, new)
+            J_exec = float(self.controller.cost_of(kept, k, x))
+            iters = int(getattr(last_res, "iterations", 0))
+            return ControlDecision(k, False, 0.0, 0.0, J_exec, J_exec, 0, iters, -1, True)
+        k_valid, parts = self._plan(k, new)
         old = None if len(self.timeline) == 0 else self._executed(self.timeline, k, k_end, new)
         J_old = None if old is None else float(self.controller.cost_of(old, k, x))
         if not parts:
@@ -277,10 +285,10 @@ class OperatorNode:
         else:
             J_exec = float(J_old) if J_old is not None else float("nan")
             d_after = d
-        last_res = getattr(self.controller, "last_result", None)
         iters = int(getattr(last_res, "iterations", 0)) if last_res is not None else 0
         kv = k_valid if gamma else -1
-        return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv)
+        failed = bool(getattr(last_res, "replan_failed", False))
+        return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv, failed)
 
     def _plan(self, k: int, new: Policy) -> tuple[int, list[AffinePolicy]]:
         """The first step the new policy can take effect at, and its parts to send."""

@@ -150,6 +150,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         "J_exec": np.empty(C),
         "J_new": np.empty(C),
         "ilqg_iterations": np.zeros(C, dtype=np.int64),
+        "replan_failed": np.zeros(C, dtype=np.int8),
         "bytes_ctrl_msg": np.zeros(C, dtype=np.int64),
         "x_goal": np.asarray(setup.x_goal, dtype=float),
         "ts_s": np.asarray(setup.ts_s),
@@ -190,6 +191,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
             A["J_exec"][c] = dec.J_exec
             A["J_new"][c] = dec.J_new
             A["ilqg_iterations"][c] = dec.iterations
+            A["replan_failed"][c] = dec.replan_failed
             A["bytes_ctrl_msg"][c] = dec.bytes_sent
             A["k_valid_ctrl"][c] = dec.k_valid
             ctrl_sent = dec.gamma
@@ -309,6 +311,7 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "desync_max_steps": int(max((ev.steps for ev in events), default=0)),
         "desync_unresolved": int(sum(not ev.resolved for ev in events)),
         "steps_in_flight_est": int(A["in_flight_est"].sum()),
+        "replan_failed": int(A["replan_failed"].sum()),
     }
     s.update(setup.meta)
     s.update(link.stats(K * setup.ts_s))
