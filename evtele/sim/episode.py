@@ -99,6 +99,7 @@ class EpisodeSetup:
     delta_ctrl: float
     meta: dict = field(default_factory=dict)
     link: Link | None = None  # None: the ideal link over ``transport``
+    joint_limits: tuple[np.ndarray, np.ndarray] | None = None  # (q_min, q_max) [nq], +-inf: none
 
 
 @dataclass
@@ -313,6 +314,10 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "steps_in_flight_est": int(A["in_flight_est"].sum()),
         "replan_failed": int(A["replan_failed"].sum()),
     }
+    if setup.joint_limits is not None:
+        from evtele.control.limits import joint_limit_violation
+
+        s.update(joint_limit_violation(A["x_true"], *setup.joint_limits))
     s.update(setup.meta)
     s.update(link.stats(K * setup.ts_s))
     rejected_nodes = {
@@ -362,6 +367,7 @@ def build_setup(
     memory transport is ideal and the CAN transport timed.
     """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
+    from evtele.control.limits import position_limits, with_joint_limits
     from evtele.transport import create_transport
 
     robot = task.load_robot()
@@ -401,8 +407,14 @@ def build_setup(
     # against gravity (zero for the paper's horizontal arm). From zero torque,
     # a robot under gravity falls out of its workspace within the horizon.
     u_hold = np.clip(robot.gravity_torque(x0[: robot.nq]), robot.u_min, robot.u_max)
+    # The planner also keeps clear of the URDF's position limits (a penalty
+    # that is zero away from them); the realised cost stays the task's.
     controller = ILQGController(
-        robot, cost, k_end=K, settings=settings, us_init=np.tile(u_hold, (K, 1))
+        robot,
+        with_joint_limits(cost, robot),
+        k_end=K,
+        settings=settings,
+        us_init=np.tile(u_hold, (K, 1)),
     )
     opts = dict(transport_options or {})
     opts.setdefault("float_format", task.float_format)
@@ -440,6 +452,7 @@ def build_setup(
         delta_est=task.delta_est,
         delta_ctrl=task.delta_ctrl,
         link=lk,
+        joint_limits=position_limits(robot),
         meta={
             "seed": int(seed),
             "replan_period_s": task.replan_period_s,

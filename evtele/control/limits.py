@@ -1,0 +1,173 @@
+"""Joint position limits in the controller: a penalty in the cost, and the violation of a run.
+
+The URDF's position limits ``q_min <= q <= q_max`` are not a constraint of
+the iLQG problem (the box QPs are on the torques); they enter as a quadratic
+penalty that is zero inside the limits shrunk by a margin ::
+
+    p(q) = w * sum_i ( max(0, q_i - (q_max_i - m_i))^2 + max(0, (q_min_i + m_i) - q_i)^2 )
+
+added to every stage cost and to the terminal cost (:class:`JointLimitPenalty`).
+``m_i`` is ``margin_frac`` of the joint's range, at most ``margin_max_rad``, so
+that the planned motion stays clear of the limits and the closed loop, whose
+noise moves it off the plan, rarely crosses them. Inside the margin the
+penalty, its gradient and Hessian are exactly zero, so a task that never
+comes near its limits (the paper's arm, limits +-4 pi) is solved exactly as
+without it.
+
+A joint whose limits are equal (the URDF's "unspecified" 0, 0) or not finite
+counts as unlimited, as in :func:`evtele.sim.task.default_task`.
+
+:func:`joint_limit_violation` measures how far a trajectory went past the
+URDF's limits (no margin): summary.json reports it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from evtele.control.costs import Cost, StageDerivatives
+from evtele.errors import DimensionError
+
+__all__ = ["position_limits", "JointLimitPenalty", "with_joint_limits", "joint_limit_violation"]
+
+
+def position_limits(robot: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(q_min [nq], q_max [nq])`` of a Pinocchio-backed robot, ``-inf/inf`` where unlimited.
+
+    None if the robot has no model or no joint is limited.
+    """
+    model = getattr(robot, "model", None)
+    if model is None or not hasattr(model, "lowerPositionLimit"):
+        return None
+    lo = np.array(model.lowerPositionLimit, dtype=float)
+    hi = np.array(model.upperPositionLimit, dtype=float)
+    unlimited = ~(np.isfinite(lo) & np.isfinite(hi)) | (hi <= lo) | (np.abs(lo) > 1e10)
+    lo[unlimited], hi[unlimited] = -np.inf, np.inf
+    if not np.any(np.isfinite(lo)):
+        return None
+    return lo, hi
+
+
+class JointLimitPenalty(Cost):
+    """``base`` plus the joint-limit penalty ``p(q)`` (module docstring) at every step.
+
+    ``q_min``, ``q_max [nq]`` (``+-inf``: unlimited); ``weight`` ``w`` per
+    step, in cost units per rad^2; the state is ``x = (q, v)`` with the
+    first ``nq`` entries the joint positions.
+    """
+
+    def __init__(
+        self,
+        base: Cost,
+        q_min: np.ndarray,
+        q_max: np.ndarray,
+        *,
+        weight: float = 1e4,
+        margin_frac: float = 0.02,
+        margin_max_rad: float = 0.05,
+    ) -> None:
+        lo = np.asarray(q_min, dtype=float)
+        hi = np.asarray(q_max, dtype=float)
+        if lo.shape != hi.shape or lo.ndim != 1 or lo.shape[0] > base.nx:
+            raise DimensionError(
+                f"q_min {lo.shape} and q_max {hi.shape} must be [nq] with nq <= nx={base.nx}"
+            )
+        if not (np.isfinite(weight) and weight > 0):
+            raise DimensionError(f"weight={weight!r} must be a positive number")
+        self.base = base
+        self.nx, self.nu = base.nx, base.nu
+        self.nq = int(lo.shape[0])
+        rng = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+        m = np.minimum(margin_frac * rng, margin_max_rad)
+        self.q_lo = lo + m  # where the penalty starts
+        self.q_hi = hi - m
+        self.weight = float(weight)
+
+    def _excess(self, q: np.ndarray) -> np.ndarray:
+        """Signed excess past the shrunk limits (0 inside), same shape as ``q [..., nq]``."""
+        return np.maximum(q - self.q_hi, 0.0) - np.maximum(self.q_lo - q, 0.0)
+
+    def penalty(self, q: np.ndarray) -> np.ndarray:
+        """``p(q)`` for ``q [..., nq]``."""
+        e = self._excess(q)
+        return self.weight * np.sum(e * e, axis=-1)
+
+    # ------------------------------------------------------------ per step
+    def stage(self, k: int, x: np.ndarray, u: np.ndarray) -> float:
+        return self.base.stage(k, x, u) + float(self.penalty(np.asarray(x)[: self.nq]))
+
+    def terminal(self, k: int, x: np.ndarray) -> float:
+        return self.base.terminal(k, x) + float(self.penalty(np.asarray(x)[: self.nq]))
+
+    def _add_grad_hess(self, q: np.ndarray, lx: np.ndarray, lxx: np.ndarray) -> None:
+        e = self._excess(q)
+        act = e != 0.0
+        if not np.any(act):
+            return
+        nq = self.nq
+        lx[..., :nq] += 2.0 * self.weight * e
+        idx = np.arange(nq)
+        lxx[..., idx, idx] += 2.0 * self.weight * act
+
+    def stage_derivatives(self, k, x, u):
+        lx, lu, lxx, luu, lux = self.base.stage_derivatives(k, x, u)
+        lx, lxx = np.array(lx, dtype=float), np.array(lxx, dtype=float)
+        self._add_grad_hess(np.asarray(x)[: self.nq], lx, lxx)
+        return lx, lu, lxx, luu, lux
+
+    def terminal_derivatives(self, k, x):
+        vx, vxx = self.base.terminal_derivatives(k, x)
+        vx, vxx = np.array(vx, dtype=float), np.array(vxx, dtype=float)
+        self._add_grad_hess(np.asarray(x)[: self.nq], vx, vxx)
+        return vx, vxx
+
+    # ------------------------------------------------------------- batched
+    def stage_batch(self, k0: int, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        return self.base.stage_batch(k0, xs, us) + self.penalty(xs[:, : self.nq])
+
+    def total(self, k0: int, xs: np.ndarray, us: np.ndarray) -> float:
+        J = self.base.total(k0, xs, us)
+        p = self.penalty(xs[:, : self.nq])
+        # exactly the base cost when no state is past the shrunk limits
+        return J + float(np.sum(p)) if np.any(p) else J
+
+    def derivatives_batch(
+        self, k0: int, xs: np.ndarray, us: np.ndarray, out: StageDerivatives
+    ) -> None:
+        self.base.derivatives_batch(k0, xs, us, out)
+        T = us.shape[0]
+        self._add_grad_hess(xs[:T, : self.nq], out.lx, out.lxx)
+        self._add_grad_hess(xs[T, : self.nq], out.vx, out.vxx)
+
+
+def with_joint_limits(cost: Cost, robot: Any, **kw: float) -> Cost:
+    """``cost`` with the robot's position-limit penalty, or ``cost`` itself if it has no limits."""
+    lim = position_limits(robot)
+    if lim is None:
+        return cost
+    return JointLimitPenalty(cost, lim[0], lim[1], **kw)
+
+
+def joint_limit_violation(
+    x_true: np.ndarray, q_min: np.ndarray, q_max: np.ndarray
+) -> dict[str, float | int]:
+    """How far ``x_true [K+1, nx]`` went past ``q_min <= q <= q_max`` (``[nq]``, ``+-inf`` = none).
+
+    Returns ``joint_limit_violation`` (the largest excess over all steps and
+    joints, rad or m, 0 if none), ``joint_limit_violation_steps`` (steps with
+    any joint past a limit) and ``joint_limit_violation_joint`` (the joint
+    index of the largest excess, -1 if none).
+    """
+    lo, hi = np.asarray(q_min, dtype=float), np.asarray(q_max, dtype=float)
+    q = np.asarray(x_true, dtype=float)[:, : lo.shape[0]]
+    e = np.maximum(np.maximum(q - hi, lo - q), 0.0)
+    worst = float(np.max(e, initial=0.0))
+    return {
+        "joint_limit_violation": worst,
+        "joint_limit_violation_steps": int(np.count_nonzero(np.any(e > 0.0, axis=1))),
+        "joint_limit_violation_joint": int(np.unravel_index(np.argmax(e), e.shape)[1])
+        if worst > 0
+        else -1,
+    }
