@@ -6,31 +6,60 @@ Problems (the same as tests/test_control_crocoddyl.py, built by
 - arm: the paper's reach, two-link arm, T = 2000, ts = 0.01, no limits,
   against ``crocoddyl.SolverFDDP``;
 - ur5: UR5 reach with its URDF torque limits (150/28 Nm), T = 100, against
-  ``crocoddyl.SolverBoxFDDP``. Gravity is set to zero on both sides, because
-  Crocoddyl 3.2.1's FreeFwdDynamics ignores it under pin 4.1.0.
+  ``crocoddyl.SolverBoxFDDP``;
+- panda: Panda (7 joints, fingers locked) reach with its URDF torque limits
+  (87/12 Nm), T = 200, against ``crocoddyl.SolverBoxFDDP``.
 
-Both solvers start from the same zero-torque rollout and run to the same
-accuracy (see TH_STOP / SETTINGS); solver objects are built outside the timing.
-Each timing is the best of ``--repeat`` runs (the machine is shared). Also
-reported: numba compile time (fresh cache, in a subprocess) and cached load
-time, ``policy_cost`` at T = 2000, a warm vs a cold replan, and the closed-loop
-paper episode. The last line is one JSON object.
+Gravity is set to zero on both sides for the UR5 and the Panda, because
+Crocoddyl 3.2.1's FreeFwdDynamics ignores it under pin 4.1.0.
+
+Fairness:
+
+- one thread for both: ``OMP_NUM_THREADS=1`` is set before Crocoddyl is
+  imported and the problem's ``nthreads`` is set to 1; numba's threads are
+  fixed to 1 (``numba.set_num_threads``); evtele's kernels are serial anyway;
+- the same stopping rule for both: stop at the first iteration whose
+  relative cost change is below ``TOL_COST_REL`` (evtele: ``tol_cost_rel``,
+  its gradient test off). Crocoddyl has no such rule, so an untimed
+  calibration runs it for 1, 2, ... iterations from the same guess and finds
+  the first ``n`` where the rule holds; the timed runs then run exactly ``n``
+  iterations (``th_stop`` tiny). Its ``iter`` counts from 0 when it stops on
+  its own test, but equals ``max_iter`` when it runs out; the count used is
+  the number of iterations it ran, checked against ``iter``;
+- both start from the same zero-torque rollout; solver objects and guesses
+  are built outside the timing;
+- the repeats are interleaved (evtele, Crocoddyl, evtele, ...; the order
+  alternates), and the min and the median over ``--repeat`` runs are
+  reported; the per-iteration ratio is evtele's time per iteration over
+  Crocoddyl's, from the mins (``*_per_iter_ratio``) and from the medians
+  (``*_per_iter_ratio_median``), with the relative difference of the final
+  costs (``*_cost_rel_diff``).
+
+Also reported (unless ``--no-extras``): numba compile time (fresh cache, in a
+subprocess) and cached load time, ``policy_cost`` at T = 2000, a warm vs a
+cold replan, and the closed-loop paper episode. The last line is one JSON
+object.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import subprocess
-import sys
-import tempfile
-import time
 
-import numpy as np
-import pinocchio as pin
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy / crocoddyl load their OpenMP runtime
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-from evtele.control import (
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from evtele.control import (  # noqa: E402
     ILQGController,
     ILQGSettings,
     ILQGSolver,
@@ -38,13 +67,11 @@ from evtele.control import (
     paper_arm_cost,
     policy_cost,
 )
-from evtele.control.benchmarks import crocoddyl_problem, replanning_episode
-from evtele.robot import load_robot
+from evtele.control.benchmarks import crocoddyl_problem, replanning_episode  # noqa: E402
+from evtele.robot import load_robot  # noqa: E402
 
-# Both solvers run to the same accuracy (cost to ~1e-12 relative): Crocoddyl's
-# default th_stop (1e-9) stops the arm after 4 iterations, 5e-6 away in cost.
-TH_STOP = 1e-16
-SETTINGS = ILQGSettings(tol_cost_rel=1e-12, tol_grad=1e-10, max_iterations=100)
+TOL_COST_REL = 1e-12
+SETTINGS = ILQGSettings(tol_cost_rel=TOL_COST_REL, tol_grad=0.0, max_iterations=200)
 
 X0_ARM = np.array([0.0, np.pi, 0.0, 0.0])
 XG_ARM = np.array([np.pi / 2, 0.0, 0.0, 0.0])
@@ -59,39 +86,103 @@ def _best(fn, repeat):
     return best, out
 
 
-def _crocoddyl_from_rest(solver_cls, problem, T, nu, max_iter):
-    """A closure that runs ``solver_cls`` on ``problem`` from the zero-torque rollout.
+def _crocoddyl_runner(solver_cls, problem, T, nu, max_iter=200):
+    """Calibrate Crocoddyl's iteration count to the stopping rule; return ``(run, n)``.
 
-    The solver and the initial guess are built here, outside the timing; each
-    call solves again from the same guess and returns the solver.
+    ``run()`` solves from the zero-torque rollout for exactly ``n``
+    iterations and returns the solver (built here, outside the timing).
     """
+    problem.nthreads = 1
     us0 = [np.zeros(nu)] * T
     xs0 = problem.rollout(us0)
     solver = solver_cls(problem)
-    solver.th_stop = TH_STOP
+    solver.th_stop = 1e-300
+    J_prev = None
+    n = max_iter
+    for m in range(1, max_iter + 1):
+        solver.solve(xs0, us0, m, True)
+        J = solver.cost
+        if J_prev is not None and abs(J_prev - J) / max(abs(J_prev), 1e-300) < TOL_COST_REL:
+            n = m
+            break
+        J_prev = J
 
     def run():
-        solver.solve(xs0, us0, max_iter, True)
+        solver.solve(xs0, us0, n, True)
         return solver
 
-    return run
+    return run, n
 
 
-def _versus(
-    name: str, t_ev: float, it_ev: int, cost_ev: float, t_cr: float, it_cr: int, cost_cr: float
-) -> dict[str, float | int]:
-    """JSON fields ``{name}_*`` of one evtele-vs-Crocoddyl solve: iterations, times, ratios."""
+def _interleaved(f_ev, f_cr, repeat):
+    """Time ``f_ev``, ``f_cr`` alternately, ``repeat`` times each -> ``(t_ev, t_cr, out_ev, out_cr)``."""
+    t_ev, t_cr = [], []
+    out_ev = out_cr = None
+    for i in range(repeat):
+        order = ((f_ev, t_ev), (f_cr, t_cr)) if i % 2 == 0 else ((f_cr, t_cr), (f_ev, t_ev))
+        for f, acc in order:
+            t0 = time.perf_counter()
+            o = f()
+            acc.append(time.perf_counter() - t0)
+            if f is f_ev:
+                out_ev = o
+            else:
+                out_cr = o
+    return np.array(t_ev), np.array(t_cr), out_ev, out_cr
+
+
+def _versus(name, t_ev, it_ev, cost_ev, t_cr, it_cr, cost_cr) -> dict[str, float | int]:
+    """JSON fields ``{name}_*``: iterations, min/median times per iteration, ratios, cost diff."""
+    mn_ev, md_ev = float(np.min(t_ev)), float(np.median(t_ev))
+    mn_cr, md_cr = float(np.min(t_cr)), float(np.median(t_cr))
     return {
         f"{name}_evtele_iterations": it_ev,
         f"{name}_crocoddyl_iterations": it_cr,
-        f"{name}_evtele_total_s": t_ev,
-        f"{name}_crocoddyl_total_s": t_cr,
-        f"{name}_evtele_per_iter_ms": 1e3 * t_ev / it_ev,
-        f"{name}_crocoddyl_per_iter_ms": 1e3 * t_cr / it_cr,
-        f"{name}_per_iter_ratio": (t_ev / it_ev) / (t_cr / it_cr),
-        f"{name}_total_ratio": t_ev / t_cr,
+        f"{name}_evtele_total_s": mn_ev,
+        f"{name}_crocoddyl_total_s": mn_cr,
+        f"{name}_evtele_per_iter_ms": 1e3 * mn_ev / it_ev,
+        f"{name}_crocoddyl_per_iter_ms": 1e3 * mn_cr / it_cr,
+        f"{name}_evtele_per_iter_ms_median": 1e3 * md_ev / it_ev,
+        f"{name}_crocoddyl_per_iter_ms_median": 1e3 * md_cr / it_cr,
+        f"{name}_per_iter_ratio": (mn_ev / it_ev) / (mn_cr / it_cr),
+        f"{name}_per_iter_ratio_median": (md_ev / it_ev) / (md_cr / it_cr),
+        f"{name}_total_ratio": mn_ev / mn_cr,
         f"{name}_cost_rel_diff": abs(cost_ev - cost_cr) / abs(cost_cr),
     }
+
+
+def _compare(name, label, robot, x0, T, Q, R, Qf, xg, with_limits, solver_cls, repeat, out):
+    """Solve one problem with both solvers, interleaved; print a line and fill ``out``."""
+    cost = QuadraticCost(Q=Q, R=R, Qf=Qf, x_ref=xg)
+    ev = ILQGSolver(robot, cost, SETTINGS)
+    res = ev.solve(x0, T)  # compiles / warms the caches
+    prob = crocoddyl_problem(robot, x0, T, Q, R, Qf, xg, with_limits)
+    run_cr, n_cr = _crocoddyl_runner(solver_cls, prob, T, robot.nu)
+    s_cr = run_cr()
+    if s_cr.iter not in (n_cr, n_cr - 1):
+        raise RuntimeError(f"crocoddyl ran iter={s_cr.iter} for max_iter={n_cr}")
+    t_ev, t_cr, res, s_cr = _interleaved(lambda: ev.solve(x0, T), run_cr, repeat)
+    out.update(_versus(name, t_ev, res.iterations, res.cost, t_cr, n_cr, s_cr.cost))
+    if with_limits:
+        out[f"{name}_box_knots"] = res.qp_solves
+        out[f"{name}_proxsuite_solves"] = res.qp_proxsuite
+    tm = res.timings
+    box = (
+        f", {res.qp_solves} box knots, {res.qp_proxsuite} by ProxSuite in {1e3 * tm.qp_s:.1f} ms"
+        if with_limits
+        else ""
+    )
+    print(
+        f"{name} T={T}: evtele {res.iterations} it, min {1e3 * np.min(t_ev):.1f} / median "
+        f"{1e3 * np.median(t_ev):.1f} ms (forward+jacobians {1e3 * tm.forward_s:.1f}, backward "
+        f"{1e3 * tm.backward_s:.1f}, cost derivatives {1e3 * tm.derivatives_s:.1f} ms{box}) | "
+        f"crocoddyl {label} {n_cr} it, min {1e3 * np.min(t_cr):.1f} / median "
+        f"{1e3 * np.median(t_cr):.1f} ms | per-iteration ratio min "
+        f"{out[f'{name}_per_iter_ratio']:.2f}, median {out[f'{name}_per_iter_ratio_median']:.2f} "
+        f"| cost {res.cost:.12e} vs {s_cr.cost:.12e} (rel {out[f'{name}_cost_rel_diff']:.1e})",
+        flush=True,
+    )
+    return ev, res
 
 
 def _compile_time() -> float:
@@ -163,111 +254,86 @@ def _episode_time() -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=7, help="interleaved repeats (>= 5)")
+    ap.add_argument("--no-extras", action="store_true", help="only the three solver comparisons")
     args = ap.parse_args()
+    numba.set_num_threads(1)
     import crocoddyl
 
-    out: dict[str, float | int] = {}
-    compile_s, load_s = _compile_time()
-    out["numba_first_run_s"], out["numba_cached_run_s"] = compile_s, load_s
-    print(
-        f"numba: first process with an empty cache {compile_s:.2f} s (import + compile + "
-        f"tiny solve), with the cache {load_s:.2f} s"
-    )
+    out: dict[str, float | int] = {"omp_num_threads": 1, "numba_threads": numba.get_num_threads()}
+    if not args.no_extras:
+        compile_s, load_s = _compile_time()
+        out["numba_first_run_s"], out["numba_cached_run_s"] = compile_s, load_s
+        print(
+            f"numba: first process with an empty cache {compile_s:.2f} s (import + compile + "
+            f"tiny solve), with the cache {load_s:.2f} s"
+        )
+
+    # ------------------------------------------------------------- ur5
+    ur5 = load_robot("ur5")
+    ur5.model.gravity = pin.Motion.Zero()
+    xg5 = np.concatenate([np.array([1.5, -1.5, 1.5, 1.5, 1.5, 1.5]), np.zeros(6)])
+    _compare(
+        "ur5", "BoxFDDP", ur5, np.zeros(12), 100,
+        np.concatenate([np.ones(6), np.full(6, 0.01)]), np.full(6, 1e-4),
+        np.concatenate([np.full(6, 1e3), np.full(6, 1e2)]), xg5, True,
+        crocoddyl.SolverBoxFDDP, args.repeat, out,
+    )  # fmt: skip
+
+    # ------------------------------------------------------------- panda
+    panda = load_robot("panda")
+    panda.model.gravity = pin.Motion.Zero()
+    q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    qg = q0 + np.array([1.0, 0.8, 1.0, 0.8, 1.5, -1.0, 1.5])
+    _compare(
+        "panda", "BoxFDDP", panda, np.concatenate([q0, np.zeros(7)]), 200,
+        np.concatenate([np.ones(7), np.full(7, 0.01)]), np.full(7, 1e-4),
+        np.concatenate([np.full(7, 1e3), np.full(7, 1e2)]),
+        np.concatenate([qg, np.zeros(7)]), True, crocoddyl.SolverBoxFDDP, args.repeat, out,
+    )  # fmt: skip
 
     # ------------------------------------------------------------- arm
     arm = load_robot("two_link_arm")
     T = 2000
     cost = paper_arm_cost(XG_ARM)
-    solver = ILQGSolver(arm, cost, SETTINGS)
-    solver.solve(X0_ARM, T)
-    t_ev, res = _best(lambda: solver.solve(X0_ARM, T), args.repeat)
-    prob = crocoddyl_problem(
-        arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4), np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False
-    )
-    croc_arm = _crocoddyl_from_rest(crocoddyl.SolverFDDP, prob, T, 2, 100)
-    t_cr, s_arm = _best(croc_arm, args.repeat)
-    it_ev, it_cr = res.iterations, s_arm.iter
-    # Crocoddyl runs its knots on nthreads OpenMP threads by default; evtele is
-    # single-threaded. Also time Crocoddyl on one thread (on a loaded 2-core
-    # machine its threaded timing is the noisier one).
-    nthreads = prob.nthreads
-    prob.nthreads = 1
-    t_cr1, s_arm1 = _best(croc_arm, args.repeat)
-    prob.nthreads = nthreads
-    out["arm_crocoddyl_nthreads"] = int(nthreads)
-    out["arm_per_iter_ratio_vs_1thread"] = (t_ev / it_ev) / (t_cr1 / s_arm1.iter)
-    out.update(_versus("arm", t_ev, it_ev, res.cost, t_cr, it_cr, s_arm.cost))
-    tm = res.timings
+    solver, res = _compare(
+        "arm", "FDDP", arm, X0_ARM, T, np.zeros(4), np.full(2, 1e-4),
+        np.array([1e4, 1e4, 1e3, 1e3]), XG_ARM, False, crocoddyl.SolverFDDP, args.repeat, out,
+    )  # fmt: skip
+
+    if not args.no_extras:
+        t_nb, t_np = _backward_compare(solver, T, args.repeat)
+        out.update(backward_numba_ms=1e3 * t_nb, backward_numpy_loop_ms=1e3 * t_np)
+        print(
+            f"one backward pass, arm T={T}: compiled {1e3 * t_nb:.2f} ms, per-knot numpy loop "
+            f"{1e3 * t_np:.1f} ms ({t_np / t_nb:.0f}x)"
+        )
+        t_pc, _ = _best(lambda: policy_cost(res.policy, arm, cost, 0, X0_ARM, T), args.repeat)
+        out["policy_cost_T2000_ms"] = 1e3 * t_pc
+        print(f"policy_cost at T=2000: {1e3 * t_pc:.2f} ms")
+        # warm vs cold replan 1 s in
+        rng = np.random.default_rng(5)
+        x = X0_ARM.copy()
+        for k in range(100):
+            x = arm.step(x, res.policy(k, x)) + rng.normal(0.0, 2e-4, 4)
+        t_w, warm = _best(lambda: solver.solve(x, T - 100, 100, warm_start=res.policy), args.repeat)
+        t_c, cold = _best(lambda: solver.solve(x, T - 100, 100), args.repeat)
+        out.update(
+            replan_warm_iterations=warm.iterations,
+            replan_cold_iterations=cold.iterations,
+            replan_warm_ms=1e3 * t_w,
+            replan_cold_ms=1e3 * t_c,
+        )
+        print(
+            f"replan at k=100: warm {warm.iterations} it {1e3 * t_w:.1f} ms, cold "
+            f"{cold.iterations} it {1e3 * t_c:.1f} ms, costs {warm.cost:.10e} / {cold.cost:.10e}"
+        )
+        t_ep, _ = _best(_episode_time, max(1, args.repeat // 2))
+        out["episode_s"] = t_ep
+        print(f"closed-loop paper episode (2000 steps, 20 warm replans, 2 J_pi each): {t_ep:.2f} s")
     print(
-        f"arm T={T}: evtele {it_ev} it, {1e3 * t_ev:.1f} ms ({1e3 * t_ev / it_ev:.2f} ms/it; "
-        f"forward+jacobians {1e3 * tm.forward_s:.1f}, backward {1e3 * tm.backward_s:.1f}, "
-        f"cost derivatives {1e3 * tm.derivatives_s:.1f} ms) | crocoddyl FDDP {it_cr} it, "
-        f"{1e3 * t_cr:.1f} ms ({1e3 * t_cr / it_cr:.2f} ms/it, {nthreads} threads; "
-        f"{1e3 * t_cr1 / s_arm1.iter:.2f} ms/it on 1 thread) | ratio per it "
-        f"{out['arm_per_iter_ratio']:.2f}, total {out['arm_total_ratio']:.2f} | cost "
-        f"{res.cost:.12e} vs {s_arm.cost:.12e}"
+        json.dumps({k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in out.items()})
     )
-
-    t_nb, t_np = _backward_compare(solver, T, args.repeat)
-    out.update(backward_numba_ms=1e3 * t_nb, backward_numpy_loop_ms=1e3 * t_np)
-    print(
-        f"one backward pass, arm T={T}: compiled {1e3 * t_nb:.2f} ms, per-knot numpy loop "
-        f"{1e3 * t_np:.1f} ms ({t_np / t_nb:.0f}x)"
-    )
-
-    t_pc, _ = _best(lambda: policy_cost(res.policy, arm, cost, 0, X0_ARM, T), args.repeat)
-    out["policy_cost_T2000_ms"] = 1e3 * t_pc
-    print(f"policy_cost at T=2000: {1e3 * t_pc:.2f} ms")
-
-    # warm vs cold replan 1 s in
-    rng = np.random.default_rng(5)
-    x = X0_ARM.copy()
-    for k in range(100):
-        x = arm.step(x, res.policy(k, x)) + rng.normal(0.0, 2e-4, 4)
-    t_w, warm = _best(lambda: solver.solve(x, T - 100, 100, warm_start=res.policy), args.repeat)
-    t_c, cold = _best(lambda: solver.solve(x, T - 100, 100), args.repeat)
-    out.update(
-        replan_warm_iterations=warm.iterations,
-        replan_cold_iterations=cold.iterations,
-        replan_warm_ms=1e3 * t_w,
-        replan_cold_ms=1e3 * t_c,
-    )
-    print(
-        f"replan at k=100: warm {warm.iterations} it {1e3 * t_w:.1f} ms, cold {cold.iterations} "
-        f"it {1e3 * t_c:.1f} ms, costs {warm.cost:.10e} / {cold.cost:.10e}"
-    )
-
-    t_ep, _ = _best(_episode_time, max(1, args.repeat // 2))
-    out["episode_s"] = t_ep
-    print(f"closed-loop paper episode (2000 steps, 20 warm replans, 2 J_pi each): {t_ep:.2f} s")
-
-    # ------------------------------------------------------------- ur5
-    ur5 = load_robot("ur5")
-    ur5.model.gravity = pin.Motion.Zero()
-    T5 = 100
-    x0 = np.zeros(12)
-    xg = np.concatenate([np.array([1.5, -1.5, 1.5, 1.5, 1.5, 1.5]), np.zeros(6)])
-    Q = np.concatenate([np.ones(6), np.full(6, 0.01)])
-    R = np.full(6, 1e-4)
-    Qf = np.concatenate([np.full(6, 1e3), np.full(6, 1e2)])
-    c5 = QuadraticCost(Q=Q, R=R, Qf=Qf, x_ref=xg)
-    s5 = ILQGSolver(ur5, c5, SETTINGS)
-    s5.solve(x0, T5)
-    t_ev5, r5 = _best(lambda: s5.solve(x0, T5), args.repeat)
-    prob5 = crocoddyl_problem(ur5, x0, T5, Q, R, Qf, xg, True)
-    croc_ur5 = _crocoddyl_from_rest(crocoddyl.SolverBoxFDDP, prob5, T5, 6, 200)
-    t_cr5, sc5 = _best(croc_ur5, args.repeat)
-    out.update(_versus("ur5", t_ev5, r5.iterations, r5.cost, t_cr5, sc5.iter, sc5.cost))
-    out["ur5_qp_solves"] = r5.qp_solves
-    print(
-        f"ur5 T={T5} (limits): evtele {r5.iterations} it, {1e3 * t_ev5:.1f} ms "
-        f"({1e3 * t_ev5 / r5.iterations:.2f} ms/it, {r5.qp_solves} box QPs in "
-        f"{1e3 * r5.timings.qp_s:.1f} ms) | crocoddyl BoxFDDP {sc5.iter} it, {1e3 * t_cr5:.1f} ms "
-        f"({1e3 * t_cr5 / sc5.iter:.2f} ms/it) | ratio per it {out['ur5_per_iter_ratio']:.2f}, "
-        f"total {out['ur5_total_ratio']:.2f} | cost {r5.cost:.12e} vs {sc5.cost:.12e}"
-    )
-    print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in out.items()}))
 
 
 if __name__ == "__main__":

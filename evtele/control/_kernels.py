@@ -283,6 +283,7 @@ def backward_sweep(
     clamped,
     kkt_tol,
     nbox,
+    side,
 ):  # pragma: no cover - compiled
     """Riccati recursion of iLQG from knot ``t_start`` down to 0 (eq. (10)'s ``F_k``).
 
@@ -302,7 +303,8 @@ def backward_sweep(
     :class:`~evtele.control.boxqp.BoxQP` applies to ProxSuite's answer) it is
     the QP's minimiser and the sweep goes on. Only otherwise does it stop for
     ProxSuite. ``box [3 nu + 10, nu]``, ``clamped [nu]``: scratch; ``nbox[0]``
-    counts the knots solved that way.
+    counts the knots solved that way; ``side [T, nu]``: each knot's active set
+    (see :func:`box_clamped_step`).
 
     ``has_gaps``: the nominal is a multiple-shooting one with
     ``gaps[t] = f(x_{t-1}, u_{t-1}) - x_t``; each ``Vx[t]`` then gets
@@ -326,7 +328,9 @@ def backward_sweep(
                 if ui < lohi[0, i] or ui > lohi[1, i]:
                     out = True
             if out:
-                if not box_clamped_step(t, Hreg, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):
+                if not box_clamped_step(
+                    t, Hreg, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol, side
+                ):
                     return SWEEP_NEEDS_QP, t
                 nbox[0] += 1
         finish_knot(t, k, K, Qx, Qu, Qxx, Quu, Qux, Vx, Vxx, dV, xreg)
@@ -336,7 +340,9 @@ def backward_sweep(
 
 
 @njit(cache=True)
-def box_clamped_step(t, H, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):  # pragma: no cover
+def box_clamped_step(
+    t, H, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol, side
+):  # pragma: no cover - compiled
     """The box QP of knot ``t`` from its clamped unconstrained step, if that is optimal.
 
     ``k[t]`` holds the unconstrained step. Scales the QP as
@@ -344,7 +350,9 @@ def box_clamped_step(t, H, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):  # p
     :func:`box_polish` (clamped set, exact free solve). If the KKT residual of
     the result is at most ``kkt_tol`` it writes ``k[t]`` and the free-control
     gain ``K[t]`` (:func:`free_gain`) and returns True; else False (``k[t]``
-    and ``K[t]`` are then garbage: the caller solves the QP).
+    and ``K[t]`` are then garbage: the caller solves the QP). Before giving
+    up it tries the knot's active set of the last pass, ``side [T, nu]``
+    (int8: -1 at the lower bound, +1 at the upper, 0 free), which it updates.
     """
     nu = Qu.shape[0]
     nx = Qux.shape[1]
@@ -368,8 +376,34 @@ def box_clamped_step(t, H, Qu, Qux, us, lohi, k, K, box, clamped, kkt_tol):  # p
         y[i] = v
     kkt, _ = box_polish(Hs, gs, lo_s, hi_s, y, clamped, yp, Hf, Lf, colb, rhs)
     if not (kkt <= kkt_tol):
-        return False
+        # Warm start of the active set: this knot's clamped set in the last
+        # backward pass (side[t]: -1 lower, +1 upper, 0 free), solved exactly,
+        # clipped and polished once more.
+        any_side = False
+        for i in range(nu):
+            clamped[i] = side[t, i] != 0
+            any_side = any_side or clamped[i]
+        if not any_side:
+            return False
+        for i in range(nu):
+            yp[i] = lo_s[i] if side[t, i] < 0 else (hi_s[i] if side[t, i] > 0 else 0.0)
+        for i in range(nu):
+            acc = -gs[i]
+            for j in range(nu):
+                if clamped[j]:
+                    acc -= Hs[i, j] * yp[j]
+            rhs[i] = acc
+        if not _free_solve(Hs, clamped, rhs, yp, Hf, Lf, colb):
+            return False
+        for i in range(nu):
+            v = yp[i]
+            y[i] = lo_s[i] if v < lo_s[i] else (hi_s[i] if v > hi_s[i] else v)
+        kkt, _ = box_polish(Hs, gs, lo_s, hi_s, y, clamped, yp, Hf, Lf, colb, rhs)
+        if not (kkt <= kkt_tol):
+            return False
     box_unscale(y, D, lo, hi, lo_s, clamped, k[t])
+    for i in range(nu):
+        side[t, i] = 0 if not clamped[i] else (-1 if y[i] <= lo_s[i] else 1)
     for c in range(nx):
         for i in range(nu):
             rhs[i] = Qux[i, c]

@@ -86,6 +86,13 @@ class BoxQP:
         s.eps_duality_gap_rel = 0.0
         s.max_iter = int(max_iter)
         s.verbose = False
+        # Knots of one backward pass are solved one after the other and their
+        # QPs differ little: start from the previous knot's primal-dual point
+        # (about 10x fewer ProxSuite iterations). If that does not reach the
+        # KKT test, the knot is solved again from ProxSuite's cold start.
+        self._warm = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        self._cold = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        self.warm_retries = 0  # knots where the warm start failed and the cold one was used
         self._qp = qp
         self._initialised = False
         self._x = np.zeros(n)
@@ -148,22 +155,30 @@ class BoxQP:
                 f"definite"
             )
         qp = self._qp
-        try:
-            if self._initialised:
-                qp.update(Hs, gs, None, None, None, None, None, lo_s, hi_s)
-            else:
-                qp.init(Hs, gs, None, None, None, None, None, lo_s, hi_s)
-                self._initialised = True
-            qp.solve()
-        except Exception as err:  # ProxSuite raises with C++ text
-            raise SolverError(f"ProxSuite failed on a box QP of size {n} ({err})") from err
-        res = qp.results
+        warm = self._initialised
         y = self._y
-        np.clip(res.x, lo_s, hi_s, out=y)
         clamped = self._clamped_buf
-        kkt, polished = kern.box_polish(
-            Hs, gs, lo_s, hi_s, y, clamped, self._yp, self._Hf, self._Lf, self._col, self._rhs
-        )
+        for _attempt in (0, 1):
+            try:
+                if self._initialised:
+                    qp.settings.initial_guess = self._warm if warm else self._cold
+                    qp.update(Hs, gs, None, None, None, None, None, lo_s, hi_s)
+                else:
+                    qp.settings.initial_guess = self._cold
+                    qp.init(Hs, gs, None, None, None, None, None, lo_s, hi_s)
+                    self._initialised = True
+                qp.solve()
+            except Exception as err:  # ProxSuite raises with C++ text
+                raise SolverError(f"ProxSuite failed on a box QP of size {n} ({err})") from err
+            res = qp.results
+            np.clip(res.x, lo_s, hi_s, out=y)
+            kkt, polished = kern.box_polish(
+                Hs, gs, lo_s, hi_s, y, clamped, self._yp, self._Hf, self._Lf, self._col, self._rhs
+            )
+            if kkt <= self.kkt_tol or not warm:
+                break
+            warm = False
+            self.warm_retries += 1
         if kkt > self.kkt_tol:
             raise SolverError(
                 f"box QP of size {n}: ProxSuite status {res.info.status.name}, KKT residual "

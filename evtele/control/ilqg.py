@@ -251,6 +251,7 @@ class _Workspace:
         self.box = np.zeros((3 * nu + 10, nu))  # scratch of the compiled box step
         self.clamped = np.zeros(nu, dtype=np.bool_)
         self.nbox = np.zeros(1, dtype=np.int64)
+        self.side = np.zeros((c, nu), dtype=np.int8)  # active set per knot: -1 / 0 / +1
 
 
 class ILQGSolver:
@@ -280,6 +281,7 @@ class ILQGSolver:
         # the KKT tolerance of BoxQP, also applied to the compiled clamped step
         self._qp_kkt_tol = 1e-9
         self._n_proxsuite = 0
+        self._adaptive_fuse = self.dynamics.has_limits
 
     def _workspace(self, T: int) -> _Workspace:
         if self._ws is None or self._ws.capacity < T:
@@ -354,6 +356,7 @@ class ILQGSolver:
         cur, trial = 0, 1
         xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
         gaps = ws.gaps[: T + 1]
+        ws.side[:T] = 0  # no active-set guess carries over from another solve
         t_fw = time.perf_counter()
         ok = td.rollout(
             x0, F0, r0, xs, us, ws.Fx[cur][:T] if fuse else None, ws.Fu[cur][:T] if fuse else None
@@ -389,6 +392,7 @@ class ILQGSolver:
         converged = False
         gains_current = False
         alphas = np.asarray(st.alphas, dtype=float)
+        last_accept = 0  # index in alphas of the last accepted step size
 
         while True:
             xs, us = ws.xs[cur][: T + 1], ws.us[cur][:T]
@@ -437,10 +441,17 @@ class ILQGSolver:
             t0 = time.perf_counter()
             accepted = None
             xs_t, us_t = ws.xs[trial][: T + 1], ws.us[trial][:T]
-            Fx_t = ws.Fx[trial][:T] if fuse else None
-            Fu_t = ws.Fu[trial][:T] if fuse else None
             r_t = ws.r[:T]
-            for alpha in alphas:
+            fused = False
+            for i_alpha, alpha in enumerate(alphas):
+                # With torque limits the line search often backs off several
+                # times; Jacobians are then fused only into the trial expected
+                # to pass (the step index that passed last time), the others
+                # are plain rollouts and an accepted plain one is linearised
+                # afterwards. Without limits every trial is fused, as before.
+                fused = fuse and (not self._adaptive_fuse or i_alpha == last_accept)
+                Fx_t = ws.Fx[trial][:T] if fused else None
+                Fu_t = ws.Fu[trial][:T] if fused else None
                 kern.affine_offsets(us, xs[:T], K, k, alpha, r_t)
                 if feasible:
                     ok = td.rollout(x0, K, r_t, xs_t, us_t, Fx_t, Fu_t)
@@ -472,6 +483,7 @@ class ILQGSolver:
                     )
                 if take:
                     accepted = (float(alpha), J_new)
+                    last_accept = i_alpha
                     break
             forward_s += time.perf_counter() - t0
             iterations += 1
@@ -484,7 +496,7 @@ class ILQGSolver:
                 continue
             alpha, J_new = accepted
             cur, trial = trial, cur
-            jac_current = fuse
+            jac_current = fused
             gains_current = False
             rel = abs(J - J_new) / max(abs(J), np.finfo(float).tiny)
             J = J_new
@@ -695,6 +707,7 @@ class ILQGSolver:
                 ws.clamped,
                 kkt_tol,
                 ws.nbox,
+                ws.side,
             )
             if code == kern.SWEEP_DONE:
                 break
@@ -715,6 +728,7 @@ class ILQGSolver:
                 tq += time.perf_counter() - t0
                 return False, nqp + int(ws.nbox[0]), tq
             k[t] = qp._x
+            ws.side[t] = np.where(qp._clamped_buf, np.where(qp._x <= lohi[0] - us[t], -1, 1), 0)
             kern.finish_knot(t, k, K, ws.Qx, ws.Qu, ws.Qxx, ws.Quu, ws.Qux, Vx, Vxx, ws.dV, xreg)
             if has_gaps:
                 kern.add_gap_term(t, ws.Vx, ws.Vxx, gaps)
