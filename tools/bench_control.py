@@ -115,7 +115,7 @@ def _crocoddyl_runner(solver_cls, problem, T, nu, max_iter=200):
 
 
 def _interleaved(f_ev, f_cr, repeat):
-    """Time ``f_ev``, ``f_cr`` alternately, ``repeat`` times each -> ``(t_ev, t_cr, out_ev, out_cr)``."""
+    """Run ``f_ev`` and ``f_cr`` alternately; -> ``(t_ev, t_cr, out_ev, out_cr)``."""
     t_ev, t_cr = [], []
     out_ev = out_cr = None
     for i in range(repeat):
