@@ -568,10 +568,16 @@ def box_scale(H, g, lower, upper, Hs, gs, lo_s, hi_s, D):  # pragma: no cover - 
 
 @njit(cache=True)
 def box_unscale(y, D, lower, upper, lo_s, clamped, x):  # pragma: no cover - compiled
-    """``x = D y`` clipped to the box; clamped entries exactly on their bound."""
+    """``x = D y`` clipped to the box; clamped entries exactly on their (nearer) bound.
+
+    The nearer bound, not "at or below ``lo_s``": an unpolished ProxSuite
+    point sits a hair inside its bound, and mapping it to the other one gave
+    a step on the wrong side of the box.
+    """
     for i in range(y.shape[0]):
         if clamped[i]:
-            x[i] = lower[i] if y[i] <= lo_s[i] else upper[i]
+            hi_s = upper[i] / D[i]
+            x[i] = lower[i] if y[i] - lo_s[i] <= hi_s - y[i] else upper[i]
         else:
             v = D[i] * y[i]
             if v < lower[i]:

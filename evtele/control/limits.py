@@ -6,7 +6,9 @@ penalty that is zero inside the limits shrunk by a margin ::
 
     p(q) = w * sum_i ( max(0, q_i - (q_max_i - m_i))^2 + max(0, (q_min_i + m_i) - q_i)^2 )
 
-added to every stage cost and to the terminal cost (:class:`JointLimitPenalty`).
+added to every stage cost (weight ``w``) and to the terminal cost (weight
+``w_terminal``, larger, so that a terminal cost pulling towards a goal near
+a limit does not outweigh it) (:class:`JointLimitPenalty`).
 ``m_i`` is ``margin_frac`` of the joint's range, at most ``margin_max_rad``, so
 that the planned motion stays clear of the limits and the closed loop, whose
 noise moves it off the plan, rarely crosses them. Inside the margin the
@@ -54,8 +56,8 @@ class JointLimitPenalty(Cost):
     """``base`` plus the joint-limit penalty ``p(q)`` (module docstring) at every step.
 
     ``q_min``, ``q_max [nq]`` (``+-inf``: unlimited); ``weight`` ``w`` per
-    step, in cost units per rad^2; the state is ``x = (q, v)`` with the
-    first ``nq`` entries the joint positions.
+    step and ``terminal_weight`` at the end, in cost units per rad^2; the
+    state is ``x = (q, v)`` with the first ``nq`` entries the joint positions.
     """
 
     def __init__(
@@ -65,6 +67,7 @@ class JointLimitPenalty(Cost):
         q_max: np.ndarray,
         *,
         weight: float = 1e4,
+        terminal_weight: float = 1e6,
         margin_frac: float = 0.02,
         margin_max_rad: float = 0.05,
     ) -> None:
@@ -74,8 +77,9 @@ class JointLimitPenalty(Cost):
             raise DimensionError(
                 f"q_min {lo.shape} and q_max {hi.shape} must be [nq] with nq <= nx={base.nx}"
             )
-        if not (np.isfinite(weight) and weight > 0):
-            raise DimensionError(f"weight={weight!r} must be a positive number")
+        for name, w in (("weight", weight), ("terminal_weight", terminal_weight)):
+            if not (np.isfinite(w) and w > 0):
+                raise DimensionError(f"{name}={w!r} must be a positive number")
         self.base = base
         self.nx, self.nu = base.nx, base.nu
         self.nq = int(lo.shape[0])
@@ -84,43 +88,45 @@ class JointLimitPenalty(Cost):
         self.q_lo = lo + m  # where the penalty starts
         self.q_hi = hi - m
         self.weight = float(weight)
+        self.terminal_weight = float(terminal_weight)
 
     def _excess(self, q: np.ndarray) -> np.ndarray:
         """Signed excess past the shrunk limits (0 inside), same shape as ``q [..., nq]``."""
         return np.maximum(q - self.q_hi, 0.0) - np.maximum(self.q_lo - q, 0.0)
 
-    def penalty(self, q: np.ndarray) -> np.ndarray:
-        """``p(q)`` for ``q [..., nq]``."""
+    def penalty(self, q: np.ndarray, weight: float | None = None) -> np.ndarray:
+        """``p(q)`` for ``q [..., nq]`` (stage weight unless ``weight`` is given)."""
         e = self._excess(q)
-        return self.weight * np.sum(e * e, axis=-1)
+        return (self.weight if weight is None else weight) * np.sum(e * e, axis=-1)
 
     # ------------------------------------------------------------ per step
     def stage(self, k: int, x: np.ndarray, u: np.ndarray) -> float:
         return self.base.stage(k, x, u) + float(self.penalty(np.asarray(x)[: self.nq]))
 
     def terminal(self, k: int, x: np.ndarray) -> float:
-        return self.base.terminal(k, x) + float(self.penalty(np.asarray(x)[: self.nq]))
+        p = self.penalty(np.asarray(x)[: self.nq], self.terminal_weight)
+        return self.base.terminal(k, x) + float(p)
 
-    def _add_grad_hess(self, q: np.ndarray, lx: np.ndarray, lxx: np.ndarray) -> None:
+    def _add_grad_hess(self, q: np.ndarray, lx: np.ndarray, lxx: np.ndarray, w: float) -> None:
         e = self._excess(q)
         act = e != 0.0
         if not np.any(act):
             return
         nq = self.nq
-        lx[..., :nq] += 2.0 * self.weight * e
+        lx[..., :nq] += 2.0 * w * e
         idx = np.arange(nq)
-        lxx[..., idx, idx] += 2.0 * self.weight * act
+        lxx[..., idx, idx] += 2.0 * w * act
 
     def stage_derivatives(self, k, x, u):
         lx, lu, lxx, luu, lux = self.base.stage_derivatives(k, x, u)
         lx, lxx = np.array(lx, dtype=float), np.array(lxx, dtype=float)
-        self._add_grad_hess(np.asarray(x)[: self.nq], lx, lxx)
+        self._add_grad_hess(np.asarray(x)[: self.nq], lx, lxx, self.weight)
         return lx, lu, lxx, luu, lux
 
     def terminal_derivatives(self, k, x):
         vx, vxx = self.base.terminal_derivatives(k, x)
         vx, vxx = np.array(vx, dtype=float), np.array(vxx, dtype=float)
-        self._add_grad_hess(np.asarray(x)[: self.nq], vx, vxx)
+        self._add_grad_hess(np.asarray(x)[: self.nq], vx, vxx, self.terminal_weight)
         return vx, vxx
 
     # ------------------------------------------------------------- batched
@@ -129,17 +135,19 @@ class JointLimitPenalty(Cost):
 
     def total(self, k0: int, xs: np.ndarray, us: np.ndarray) -> float:
         J = self.base.total(k0, xs, us)
-        p = self.penalty(xs[:, : self.nq])
+        T = us.shape[0]
+        p = float(np.sum(self.penalty(xs[:T, : self.nq])))
+        p += float(self.penalty(xs[T, : self.nq], self.terminal_weight))
         # exactly the base cost when no state is past the shrunk limits
-        return J + float(np.sum(p)) if np.any(p) else J
+        return J + p if p else J
 
     def derivatives_batch(
         self, k0: int, xs: np.ndarray, us: np.ndarray, out: StageDerivatives
     ) -> None:
         self.base.derivatives_batch(k0, xs, us, out)
         T = us.shape[0]
-        self._add_grad_hess(xs[:T, : self.nq], out.lx, out.lxx)
-        self._add_grad_hess(xs[T, : self.nq], out.vx, out.vxx)
+        self._add_grad_hess(xs[:T, : self.nq], out.lx, out.lxx, self.weight)
+        self._add_grad_hess(xs[T, : self.nq], out.vx, out.vxx, self.terminal_weight)
 
 
 def with_joint_limits(cost: Cost, robot: Any, **kw: float) -> Cost:
