@@ -5,7 +5,13 @@ Todorov 2014), on the deterministic nominal model ``x_{t+1} = f(x_t, u_t)``:
 
 1. **Rollout** of an initial policy (cold: ``u = 0`` or given inputs; warm: a
    previous :class:`AffinePolicy`, shifted to the new start step, run in
-   closed loop from the new start state).
+   closed loop from the new start state). If that rollout diverges, the
+   solve starts instead from a trajectory with gaps (multiple shooting, as
+   Crocoddyl's FDDP, Mastalli et al. 2020): the gaps enter the backward pass
+   (``Vx += Vxx gap``) and the expected improvement, and each accepted step
+   of size ``alpha`` leaves ``1 - alpha`` of them open, so the guess cannot
+   make the solve diverge (see :meth:`ILQGSolver.solve`). A feasible start,
+   the default case, runs exactly the single-shooting algorithm below.
 2. **Derivatives**: cost gradients/Hessians vectorised over the horizon;
    dynamics Jacobians ``Fx, Fu`` from Pinocchio's analytic ABA derivatives.
    By default (``fuse_jacobians=True``) these are computed inside the rollout
@@ -14,13 +20,20 @@ Todorov 2014), on the deterministic nominal model ``x_{t+1} = f(x_t, u_t)``:
 3. **Backward pass** (compiled, :mod:`evtele.control._kernels`): the Riccati
    recursion on ``Q`` with Levenberg-Marquardt regularisation
    ``Quu + mu I``. At a knot where ``u_bar + k`` leaves the torque box, the
-   box QP of that knot is solved by ProxSuite (:class:`~evtele.control.boxqp.BoxQP`)
-   and the gain is built on the free controls only.
+   box QP of that knot is solved, and the gain is built on the free controls
+   only: first inside the compiled sweep, from the clamped unconstrained
+   step and then from the knot's active set of the last pass, each accepted
+   only if it passes the KKT test of :class:`~evtele.control.boxqp.BoxQP`;
+   otherwise by ProxSuite (:class:`~evtele.control.boxqp.BoxQP`, warm-started
+   from the previous knot). A knot QP that ProxSuite cannot solve counts as a
+   ``Quu`` that is not positive definite (``mu`` is raised).
 4. **Line search** over ``alpha in settings.alphas`` (1, 1/2, ..., 2^-10):
    ``u = clip(u_bar + alpha k + K (x - x_bar))``; a step is accepted when the
    actual cost reduction is at least ``accept_ratio`` times the expected one,
    ``-(alpha dV1 + alpha^2 dV2)``. A trial whose rollout diverges or whose
-   cost is not finite (it may overflow) is rejected like any other.
+   cost is not finite (it may overflow) is rejected like any other. With
+   torque limits, the Jacobians are fused only into the trial of the step
+   size accepted last time (the others are plain rollouts).
 
 Regularisation schedule (documented in :class:`ILQGSettings`): ``mu`` starts
 at ``reg_init``; it is multiplied by ``reg_increase`` (and raised to at least
