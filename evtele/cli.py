@@ -12,6 +12,7 @@
                  --runs 50 [--jobs N | --scheduler ADDRESS|local:N] --out DIR
     evtele reproduce [--runs 50] [--out DIR] [--scheduler ADDRESS|local:N]
     evtele --version          python -m evtele ...
+    evtele keygen FILE
 
 Every user error is one line on stderr (exit code 2), never a traceback, and is
 found before any work starts: nothing is written.
@@ -689,7 +690,20 @@ def build_parser() -> argparse.ArgumentParser:
     _say_none_defaults(p)
     _add_scheduler_option(p)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("keygen", help="write a new key file (mode 0600) for authenticated runs")
+    p.add_argument("file", help="where to write it; an existing file is never overwritten")
+    p.set_defaults(func=cmd_keygen)
     return ap
+
+
+def cmd_keygen(args) -> int:
+    """``evtele keygen FILE``: a fresh 256-bit key (see evtele.security.keys)."""
+    from evtele.security.keys import write_key_file
+
+    path = write_key_file(args.file)
+    print(f"wrote key file {path} (mode 0600); pass it as --key {path} or [security] key_file")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,7 @@ import numpy as np
 from evtele.control.policies import AffinePolicy
 from evtele.estimation.belief import Gaussian
 from evtele.nodes.base import NodeCounters
+from evtele.security.plausibility import Plausibility, estimate_problem, policy_problem
 from evtele.wire import EstimateMsg, PolicyMsg
 
 __all__ = [
@@ -35,11 +36,15 @@ def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
     )
 
 
-def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaussian | None:
+def belief_from_msg_checked(
+    msg, n: int, k: int, counters: NodeCounters, limits: Plausibility | None = None
+) -> Gaussian | None:
     """The belief in ``msg`` if it is an estimate the operator can use at step ``k``.
 
     An estimate of an earlier step is usable (protocol v2: the operator
-    re-propagates it); one from a later step than ``k`` is not.
+    re-propagates it); one from a later step than ``k`` is not. With
+    ``limits``, an estimate outside them is rejected as ``implausible``
+    (:mod:`evtele.security.plausibility`).
     """
     if not isinstance(msg, EstimateMsg):
         counters.reject("unexpected_type")
@@ -59,6 +64,9 @@ def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaus
         np.linalg.cholesky(0.5 * (cov + cov.T))
     except np.linalg.LinAlgError:
         counters.reject("covariance_not_pd")
+        return None
+    if limits is not None and estimate_problem(mean, cov, limits) is not None:
+        counters.reject("implausible")
         return None
     return Gaussian(mean, cov, int(msg.step))
 
@@ -100,12 +108,22 @@ def policy_from_wire(msg: PolicyMsg, u_min: np.ndarray, u_max: np.ndarray) -> Af
 
 
 def policy_from_msg(
-    msg, nx: int, nu: int, u_min: np.ndarray, u_max: np.ndarray, k: int, counters: NodeCounters
+    msg,
+    nx: int,
+    nu: int,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+    k: int,
+    counters: NodeCounters,
+    limits: Plausibility | None = None,
 ) -> AffinePolicy | None:
     """The policy in ``msg`` if the robot can run it (received at step ``k``).
 
     A policy may start in the future: it takes effect at its first step
     ``k0`` (protocol v2); whether it arrived in time is the node's business.
+    With ``limits``, a policy whose gains or offsets exceed them, that starts
+    too far ahead or whose horizon has ended before ``k``, is rejected as
+    ``implausible`` (:mod:`evtele.security.plausibility`).
     """
     if not isinstance(msg, PolicyMsg):
         counters.reject("unexpected_type")
@@ -117,5 +135,8 @@ def policy_from_msg(
         return None
     if not (np.all(np.isfinite(F)) and np.all(np.isfinite(r))):
         counters.reject("non_finite")
+        return None
+    if limits is not None and policy_problem(F, r, int(msg.k0), k, limits) is not None:
+        counters.reject("implausible")
         return None
     return policy_from_wire(msg, u_min, u_max)

@@ -81,6 +81,7 @@ class Task:
     state_weights: tuple[float, ...] | None = None  # running (x - x_goal) weights; None: 0
     float_format: str = "float32"
     link: LinkSettings | None = None  # the [link] section; None: ideal on memory, timed on CAN
+    security: dict = field(default_factory=dict, hash=False)  # [security] table, see SCHEMA
     source: str = ""
     description: str = ""
 
@@ -158,6 +159,14 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "seed": (False, "int"),
         "segment_steps": (False, "int"),
     },
+    # issue 11: keys, plausibility limits, watchdog (evtele.security, evtele.control.safe)
+    "security": {
+        "key_file": (False, "str"),
+        "max_gain": (False, "float"),
+        "max_offset": (False, "float"),
+        "watchdog_silence_s": (False, "float"),
+        "damping_time_s": (False, "float"),
+    },
 }
 # [link] key -> LinkSettings field
 _LINK_KEYS = {
@@ -169,6 +178,8 @@ _LINK_KEYS = {
     "seed": "seed",
     "segment_steps": "segment_steps",
 }
+#: [security] keys whose value must be a finite number > 0
+SECURITY_POSITIVE = ("max_gain", "max_offset", "watchdog_silence_s", "damping_time_s")
 _WINDOW_KEYS = {"start_s": "float", "end_s": "float", "scale": "float", "robot_knows": "bool"}
 
 
@@ -323,6 +334,10 @@ def _validate_numbers(t: Task, src: str) -> None:
             "triggers.divergence",
             f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}",
         )
+    for key in SECURITY_POSITIVE:
+        v = t.security.get(key)
+        if v is not None and (not (v > 0) or not math.isfinite(v)):
+            raise _err(src, f"security.{key}", f"must be a finite number > 0, got {v}")
     for i, w in enumerate(t.noise_windows):
         key = f"noise.windows[{i}]"
         for name in ("start_s", "end_s", "scale"):
@@ -500,11 +515,21 @@ def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> T
         solver={k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("solver.")},
         float_format=v.get("wire.float_format", "float32"),
         link=_link_settings(src, v),
+        security=_security(v, p.parent),
         source=src,
     )
     _validate_numbers(t, src)
     check_within_limits(t, robot, src)
     return t
+
+
+def _security(v: dict[str, Any], base: Path) -> dict[str, Any]:
+    """The [security] table; a relative ``key_file`` is relative to the task file."""
+    sec = {k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("security.")}
+    if "key_file" in sec:
+        key = Path(sec["key_file"]).expanduser()
+        sec["key_file"] = str(key if key.is_absolute() else (base / key).resolve())
+    return sec
 
 
 def _exact(src: str, key: str, vec: tuple[float, ...], n: int) -> tuple[float, ...]:

@@ -8,8 +8,20 @@ runs meshcat's :class:`~meshcat.servers.zmqserver.ZMQWebSocketBridge` in a
 child process of its own, with the HTTP server's ``listen`` pinned to
 ``127.0.0.1``, and connects a :class:`meshcat.Visualizer` to it by ``zmq_url``.
 
-Run as ``python -m evtele.viz._server``; it prints ``zmq_url=...`` and
-``web_url=...`` lines, like meshcat's server does, then serves until killed.
+Two more defences:
+
+- **Host header.** The HTTP and websocket server answers only requests whose
+  ``Host`` header names ``127.0.0.1`` or ``localhost`` (any port); any other
+  gets 403. A web page the user visits cannot reach the viewer through a DNS
+  name that it rebinds to 127.0.0.1 (DNS rebinding).
+- **Parent watchdog.** The server ends when the process that started it ends,
+  however it ends (SIGKILL included, when no ``close`` or ``atexit`` runs): a
+  thread in the server checks every 0.2 s that its parent is still its
+  parent, and exits otherwise.
+
+Run as ``python -m evtele.viz._server [--parent-pid PID]``; it prints
+``zmq_url=...`` and ``web_url=...`` lines, like meshcat's server does, then
+serves until killed or until process PID ends.
 """
 
 from __future__ import annotations
@@ -30,10 +42,23 @@ from evtele.errors import EvteleError
 if TYPE_CHECKING:  # pragma: no cover
     import meshcat
 
-__all__ = ["LOCALHOST", "MeshcatServer", "MeshcatServerError"]
+__all__ = ["LOCALHOST", "ALLOWED_HOSTS", "MeshcatServer", "MeshcatServerError", "host_allowed"]
 
 #: The only address the viewer's sockets bind to.
 LOCALHOST = "127.0.0.1"
+#: Host header names the viewer's HTTP server answers.
+ALLOWED_HOSTS = frozenset({"127.0.0.1", "localhost"})
+PARENT_POLL_S = 0.2
+
+
+def host_allowed(host: str | None) -> bool:
+    """Whether a ``Host`` header value (``name`` or ``name:port``) names this machine."""
+    if not host:
+        return False
+    name, sep, port = host.strip().rpartition(":")
+    if not sep or not port.isdigit():
+        name = host.strip()
+    return name.lower() in ALLOWED_HOSTS
 
 
 class MeshcatServerError(EvteleError):
@@ -55,7 +80,7 @@ class MeshcatServer:
         pkg_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH", "")) if p)
         self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
-            [sys.executable, "-u", "-m", "evtele.viz._server"],
+            [sys.executable, "-u", "-m", "evtele.viz._server", "--parent-pid", str(os.getpid())],
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             stdin=subprocess.DEVNULL,
@@ -129,16 +154,45 @@ def _pump(stream: io.BufferedReader | None, out: queue.Queue[str]) -> None:
     out.put("")  # EOF: the child exited
 
 
-def _serve() -> None:  # pragma: no cover - runs in the child process
+def _watch_parent(parent_pid: int) -> None:  # pragma: no cover - runs in the child
+    """Exit the process as soon as ``parent_pid`` is no longer its parent."""
+    import time
+
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)  # the parent is gone: no clean-up can be owed to it
+
+
+def _serve(argv: list[str] | None = None) -> None:  # pragma: no cover - runs in the child
+    import argparse
     import functools
 
+    import tornado.web
     from meshcat.servers.zmqserver import ZMQWebSocketBridge
+
+    ap = argparse.ArgumentParser(prog="python -m evtele.viz._server")
+    ap.add_argument("--parent-pid", type=int, help="exit when this process ends")
+    args = ap.parse_args(argv)
+    if args.parent_pid is not None:
+        if os.getppid() != args.parent_pid:  # already gone before we started
+            sys.exit(0)
+        threading.Thread(target=_watch_parent, args=(args.parent_pid,), daemon=True).start()
 
     class LocalhostBridge(ZMQWebSocketBridge):
         def make_app(self):  # type: ignore[no-untyped-def]
             app = super().make_app()
             # tornado's default address "" means all interfaces
             app.listen = functools.partial(app.listen, address=LOCALHOST)
+            find = app.find_handler
+
+            def find_handler(request, **kwargs):  # type: ignore[no-untyped-def]
+                if not host_allowed(request.headers.get("Host")):  # none: HTTP/1.0, refused
+                    return app.get_handler_delegate(
+                        request, tornado.web.ErrorHandler, {"status_code": 403}
+                    )
+                return find(request, **kwargs)
+
+            app.find_handler = find_handler
             return app
 
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
