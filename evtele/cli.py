@@ -333,6 +333,10 @@ def cmd_run(args) -> int:
     task = with_link_flags(args, task, name)
     if args.viz_wait and not args.viz:
         raise ConfigError("--viz-wait needs --viz")
+    if name == "can":  # issue 11: nothing on a bus may command an unbounded torque
+        from evtele.security.plausibility import require_torque_limits
+
+        require_torque_limits(task.load_robot())
     out = None if args.out is None else _check_out(args.out)
     on_step = None
     viewer = None

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Plausibility", "policy_problem", "estimate_problem"]
+__all__ = ["Plausibility", "policy_problem", "estimate_problem", "require_torque_limits"]
 
 _DEFAULT_U_REF = 1e3
 _GAIN_RESOLUTION = 1e-5
@@ -137,3 +137,24 @@ def estimate_problem(mean: np.ndarray, cov: np.ndarray, lim: Plausibility) -> st
         i = int(big[0])
         return f"std[{i}]={std[i]:.6g} exceeds {lim.max_std[i]:.6g}"
     return None
+
+
+def require_torque_limits(robot, what: str = "a CAN run") -> None:
+    """Refuse ``what`` for a robot with a joint whose torque is not limited.
+
+    Every torque the robot applies is clipped to ``robot.u_max`` (the URDF
+    efforts, or the task's ``[robot] u_max``); a real link must not be able
+    to command an unbounded torque, so a joint with no limit is an error.
+    """
+    from evtele.errors import ConfigError
+
+    u = np.asarray(robot.u_max, dtype=float)
+    free = np.flatnonzero(~np.isfinite(u))
+    if free.size:
+        names = [robot.model.names[int(i) + 1] for i in free[:3]]  # joint 0 is the universe
+        more = f" and {free.size - 3} more" if free.size > 3 else ""
+        raise ConfigError(
+            f"{what} needs a torque limit on every joint, and robot {robot.name!r} has none "
+            f"on {', '.join(names)}{more} (URDF effort 0 or missing); set [robot] u_max "
+            f"in the task file"
+        )
