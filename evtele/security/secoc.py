@@ -160,11 +160,13 @@ class FreshnessStore:
     ``path``, the file is locked for the life of the store (two processes must
     never send with the same counters) and every change that matters across a
     restart is written atomically (temporary file, fsync, rename) before it
-    takes effect. Without one, the state lasts as long as the object.
+    takes effect (fsynced for the sender's bound, and for the receiver's last
+    value with ``sync_rx``). Without one, the state lasts as long as the object.
     """
 
-    def __init__(self, path: str | Path | None = None) -> None:
+    def __init__(self, path: str | Path | None = None, *, sync_rx: bool = False) -> None:
         self.path = None if path is None else Path(path)
+        self.sync_rx = bool(sync_rx)
         self._tx_next: dict[str, int] = {}
         self._tx_reserved: dict[str, int] = {}
         self._rx_last: dict[str, int] = {}
@@ -218,7 +220,7 @@ class FreshnessStore:
         self._tx_next = dict(tx)  # every value below the bound may have been used
         self._rx_last = rx
 
-    def _save(self, tx_reserved: dict[str, int], rx_last: dict[str, int]) -> None:
+    def _save(self, tx_reserved: dict[str, int], rx_last: dict[str, int], sync: bool) -> None:
         if self.path is None:
             return
         data = json.dumps(
@@ -231,8 +233,15 @@ class FreshnessStore:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()
-                os.fsync(f.fileno())
+                if sync:
+                    os.fsync(f.fileno())
             os.replace(tmp, self.path)
+            if sync:
+                dfd = os.open(d, os.O_RDONLY)
+                try:
+                    os.fsync(dfd)
+                finally:
+                    os.close(dfd)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
@@ -249,7 +258,7 @@ class FreshnessStore:
         if fv >= self._tx_reserved.get(kind, 0):
             reserved = dict(self._tx_reserved)
             reserved[kind] = min(fv + RESERVE_BLOCK, FV_MAX + 1)
-            self._save(reserved, self._rx_last)
+            self._save(reserved, self._rx_last, sync=True)
             self._tx_reserved = reserved
         self._tx_next[kind] = fv + 1
         return fv
@@ -259,9 +268,12 @@ class FreshnessStore:
         return self._rx_last.get(kind, 0)
 
     def accept_rx(self, kind: str, fv: int) -> None:
+        if self.path is None:
+            self._rx_last[kind] = fv
+            return
         rx = dict(self._rx_last)
         rx[kind] = fv
-        self._save(self._tx_reserved, rx)
+        self._save(self._tx_reserved, rx, sync=self.sync_rx)  # first persist, then take effect
         self._rx_last = rx
 
     def __repr__(self) -> str:
@@ -290,12 +302,18 @@ class SecOCEndpoint:
         self.side = side
         self.kinds = dict(DATA_IDS if kinds is None else kinds)
         self.store = store if store is not None else FreshnessStore()
-        # a CMAC context per direction, copied per message: saves the key schedule
-        self.__cmac = {
-            d: cmac.CMAC(algorithms.AES(keys.key(d)))
-            for d in ("robot->operator", "operator->robot")
+        # per kind: a keyed CMAC context, copied per message (saves the key
+        # schedule), and the data id's bytes
+        self.__mac_ctx = {
+            name: (
+                cmac.CMAC(algorithms.AES(keys.key(mk.direction))),
+                mk.data_id.to_bytes(2, "little"),
+            )
+            for name, mk in self.kinds.items()
         }
         self._history: dict[str, deque[int]] = {}
+        self._sends = frozenset(k for k, mk in self.kinds.items() if mk.sender == side)
+        self._receives = frozenset(self.kinds) - self._sends
 
     def __repr__(self) -> str:
         return f"SecOCEndpoint(side={self.side!r}, store={self.store!r})"
@@ -314,23 +332,21 @@ class SecOCEndpoint:
             raise ConfigError(f"the {self.side} does not {verb} {kind!r} messages")
         return mk
 
-    def _mac(self, mk: MessageKind, inner: bytes, fv: int) -> bytes:
-        c = self.__cmac[mk.direction].copy()
-        c.update(mk.data_id.to_bytes(2, "little"))
-        c.update(inner)
-        c.update(fv.to_bytes(8, "little"))
+    def _mac(self, kind: str, inner: bytes, fv: int) -> bytes:
+        base, data_id = self.__mac_ctx[kind]
+        c = base.copy()
+        c.update(data_id + inner + fv.to_bytes(8, "little"))
         return c.finalize()[:MAC_BYTES]
 
     def protect(self, inner: bytes, kind: str) -> bytes:
         """``inner || FV_low || MAC`` with the next freshness value of ``kind``."""
-        mk = self._kind(kind, sending=True)
-        inner = bytes(inner)
+        if kind not in self._sends:
+            self._kind(kind, sending=True)  # raises the error that says why
+        if type(inner) is not bytes:
+            inner = bytes(inner)
         fv = self.store.next_tx(kind)
-        return (
-            inner
-            + (fv & (_FV_WIRE_MOD - 1)).to_bytes(FV_WIRE_BYTES, "little")
-            + self._mac(mk, inner, fv)
-        )
+        low = (fv & (_FV_WIRE_MOD - 1)).to_bytes(FV_WIRE_BYTES, "little")
+        return inner + low + self._mac(kind, inner, fv)
 
     def verify(self, data: bytes, kind: str) -> bytes:
         """The inner message of a secured message of ``kind``, or :class:`AuthError`.
@@ -338,8 +354,10 @@ class SecOCEndpoint:
         Nothing changes on a rejection; on acceptance the freshness state
         advances (and is persisted) before this returns.
         """
-        mk = self._kind(kind, sending=False)
-        data = bytes(data)
+        if kind not in self._receives:
+            self._kind(kind, sending=False)
+        if type(data) is not bytes:
+            data = bytes(data)
         n = len(data)
         if n <= TRAILER_BYTES:
             raise AuthError("malformed", f"{n} bytes, a secured message has > {TRAILER_BYTES}")
@@ -348,7 +366,7 @@ class SecOCEndpoint:
         last = self.store.last_rx(kind)
         fv = reconstruct_fv(fv_low, last)
         if not (0 <= fv <= FV_MAX) or not hmac.compare_digest(
-            self._mac(mk, inner, fv), data[n - MAC_BYTES :]
+            self._mac(kind, inner, fv), data[n - MAC_BYTES :]
         ):
             raise AuthError("auth_failed", f"{kind}: the MAC does not match")
         if fv <= last:
