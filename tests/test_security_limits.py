@@ -48,3 +48,44 @@ def test_a_can_run_refuses_a_robot_without_torque_limits(tmp_path, capsys) -> No
     assert rc == 2
     assert "needs a torque limit on every joint" in err and "[robot] u_max" in err
     assert err.count("\n") == 1
+
+
+def _task_with(tmp_path, table: str):
+    text = PAPER.read_text().split("[security]")[0] + "[security]\n" + table
+    text = text.replace(
+        'model = "two_link_arm"', f'model = "{SHIPPED_ROBOTS_DIR}/two_link_arm/two_link_arm.urdf"'
+    )
+    p = tmp_path / "sub" / "t.toml"
+    p.parent.mkdir(exist_ok=True)
+    p.write_text(text)
+    return p
+
+
+def test_security_table_of_a_task(tmp_path) -> None:
+    from evtele.errors import ConfigError
+
+    t = load_task(
+        _task_with(
+            tmp_path,
+            'key_file = "keys/robot.key"\nmax_gain = 5e4\nmax_offset = 6e4\n'
+            "watchdog_silence_s = 0.5\ndamping_time_s = 0.2\n",
+        )
+    )
+    assert t.security == {
+        "key_file": str(tmp_path / "sub" / "keys" / "robot.key"),  # relative to the task file
+        "max_gain": 5e4,
+        "max_offset": 6e4,
+        "watchdog_silence_s": 0.5,
+        "damping_time_s": 0.2,
+    }
+    assert load_task(PAPER).security == {"max_gain": 1e5, "max_offset": 1e5}
+    for table, key in [
+        ("max_gain = -1.0\n", "security.max_gain"),
+        ("max_offset = 0.0\n", "security.max_offset"),
+        ("watchdog_silence_s = nan\n", "security.watchdog_silence_s"),
+        ('max_gain = "big"\n', "security.max_gain"),
+        ("key_fiel = 'x'\n", "security.key_fiel"),
+    ]:
+        with pytest.raises(ConfigError) as ei:
+            load_task(_task_with(tmp_path, table))
+        assert key in str(ei.value), (table, str(ei.value))
