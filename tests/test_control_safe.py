@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evtele.control.safe import default_damping_time_s, safe_action
+from evtele.control.policies import AffinePolicy
+from evtele.control.safe import Watchdog, default_damping_time_s, policy_covers, safe_action
 from evtele.errors import ConfigError
 from evtele.sim.task import _default_start_goal
 
@@ -66,3 +67,33 @@ def test_damping_time_must_keep_the_euler_step_stable(robot_loader) -> None:
     u = safe_action(robot, x, damping_time_s=0.5)
     M = robot.mass_matrix(x[:2])
     assert np.allclose(u, robot.gravity_torque(x[:2]) - M @ x[2:] / 0.5)
+
+
+def _pol(k0: int, M: int) -> AffinePolicy:
+    return AffinePolicy(k0=k0, F=np.zeros((M, 1, 2)), r=np.zeros((M, 1)), u_min=None, u_max=None)
+
+
+def test_watchdog_engages_when_no_policy_covers_the_step() -> None:
+    wd = Watchdog(ts_s=0.01)
+    assert wd.check(0, None) == "no_policy"
+    p = _pol(5, 10)  # covers 5 .. 14
+    assert [policy_covers(p, k) for k in (4, 5, 14, 15)] == [False, True, True, False]
+    assert wd.check(4, p) == "policy_not_started"
+    assert wd.check(5, p) is None and wd.check(14, p) is None
+    assert wd.check(15, p) == "policy_ended"
+    held = _pol(3, 1)  # a constant-gain policy is held
+    assert wd.check(10_000, held) is None
+    assert wd.engaged_steps == 3
+    assert wd.reasons == {"no_policy": 1, "policy_not_started": 1, "policy_ended": 1}
+
+
+def test_watchdog_silence_rule_is_off_by_default_and_counts_steps() -> None:
+    p = _pol(0, 1000)
+    quiet = Watchdog(ts_s=0.01)
+    assert all(quiet.check(k, p) is None for k in range(1000))  # the paper's silent link
+    wd = Watchdog(ts_s=0.01, silence_s=0.5)  # 50 steps
+    assert wd.check(50, p) is None and wd.check(51, p) == "silence"
+    wd.heard(60)
+    assert wd.check(110, p) is None and wd.check(111, p) == "silence"
+    with pytest.raises(ConfigError, match="watchdog_silence_s"):
+        Watchdog(ts_s=0.01, silence_s=0.0)

@@ -55,7 +55,7 @@ def test_robot_without_any_limit_gets_the_documented_fallbacks(robot_loader) -> 
         (_policy(gain=-2e6), 0, "implausible"),
         (_policy(offset=1e9), 0, "implausible"),
         (_policy(k0=0, M=5), 5, "implausible"),  # its horizon ended before step 5
-        (_policy(k0=3, M=5), 2, "wrong_step"),  # from the future
+        (_policy(k0=3, M=5), 2, "wrong_step"),  # from the future (v1's node rule)
         (_policy(gain=np.inf), 0, "non_finite"),
         (PolicyMsg(k0=0, F=np.ones((5, 2, 3)), r=np.ones((5, 2))), 0, "wrong_dimension"),
     ],
@@ -75,6 +75,12 @@ def test_plausible_policies_pass(arm10) -> None:
     ]:
         pol, c = _run(msg, lim, k)
         assert pol is not None and c.n_rejected == 0
+    from evtele.security.plausibility import policy_problem
+
+    F, r = np.ones((5, 2, 4)), np.ones((5, 2))
+    assert lim.max_lead_steps == 1000  # 10 s at 100 Hz
+    assert policy_problem(F, r, 1003, 3, lim) is None  # takes effect later (protocol v2)
+    assert "more than 1000 steps" in policy_problem(F, r, 1004, 3, lim)
     # without limits (the old call) the huge policy would have been run
     pol, c = _run(_policy(gain=1e30), None)
     assert pol is not None

@@ -16,6 +16,14 @@ robot's limits like every applied torque, so a pose the limits cannot hold
 
 It is a pure function of the model and the state: the robot evaluates it on
 its own estimate, with nothing from the link.
+
+:class:`Watchdog` decides when the robot uses it: at a step that no valid
+policy covers (none has come yet, or the last one has ended), or, if a
+silence time is configured (``[security] watchdog_silence_s``), when nothing
+valid has arrived for longer than that. Event-based communication is silent
+by design when all goes well (the paper's arm hears nothing from its operator
+between 0 and 6 s), so the silence rule is off unless a task asks for it,
+and only makes sense with traffic that a healthy link always carries.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ import numpy as np
 
 from evtele.errors import ConfigError
 
-__all__ = ["safe_action", "default_damping_time_s"]
+__all__ = ["safe_action", "default_damping_time_s", "Watchdog", "policy_covers"]
 
 
 def default_damping_time_s(robot) -> float:
@@ -44,3 +52,54 @@ def safe_action(robot, x: np.ndarray, *, damping_time_s: float | None = None) ->
     q, v = x[: robot.nq], x[robot.nq :]
     u = robot.gravity_torque(q) - robot.mass_matrix(q) @ v / tau
     return robot.clip_torque(u)
+
+
+def policy_covers(policy, k: int) -> bool:
+    """Whether ``policy`` (``k0``, ``horizon``) defines the input at step ``k``.
+
+    A one-step (constant-gain) policy covers every step from its ``k0``; a
+    longer one covers ``k0 .. k0 + M - 1``.
+    """
+    if policy is None:
+        return False
+    k0, M = int(policy.k0), int(policy.horizon)
+    return k0 <= k and (M == 1 or k < k0 + M)
+
+
+class Watchdog:
+    """When the robot falls back to :func:`safe_action`, and how often it did.
+
+    ``ts_s``: the sampling time; ``silence_s``: the longest time without a
+    valid message before it engages (``None``: no silence rule). Call
+    :meth:`heard` at each step a valid message arrived and :meth:`check` once
+    per step; ``engaged_steps`` counts the steps it was engaged.
+    """
+
+    def __init__(self, ts_s: float, silence_s: float | None = None) -> None:
+        if silence_s is not None and (not (silence_s > 0) or not np.isfinite(silence_s)):
+            raise ConfigError(f"watchdog_silence_s={silence_s}: must be a finite number > 0")
+        self.silence_steps = None if silence_s is None else max(1, round(silence_s / ts_s))
+        self.last_heard = 0  # the episode's start counts as heard
+        self.engaged_steps = 0
+        self.reasons: dict[str, int] = {}
+
+    def heard(self, k: int) -> None:
+        self.last_heard = int(k)
+
+    def check(self, k: int, policy) -> str | None:
+        """``None`` if ``policy`` may run at ``k``; else why the safe action runs instead.
+
+        Reasons: ``"no_policy"``, ``"policy_ended"``, ``"policy_not_started"``,
+        ``"silence"``.
+        """
+        reason = None
+        if policy is None:
+            reason = "no_policy"
+        elif not policy_covers(policy, k):
+            reason = "policy_not_started" if k < policy.k0 else "policy_ended"
+        elif self.silence_steps is not None and k - self.last_heard > self.silence_steps:
+            reason = "silence"
+        if reason is not None:
+            self.engaged_steps += 1
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        return reason

@@ -25,9 +25,11 @@ it has none):
 - an estimate's covariance must be positive definite with every standard
   deviation at most the width of the state box (or ``max_std`` = 1e3 where the
   box is unbounded).
-- a policy must be finite, have the robot's dimensions, start no later than
-  the current step and, if it has more than one step, not have ended before
-  it (``k < k0 + M``; a one-step constant-gain policy is held).
+- a policy must be finite, have the robot's dimensions, start at most
+  ``max_lead_s`` (10 s) after the current step (protocol v2 sends policies
+  that take effect at a later step) and, if it has more than one step, not
+  have ended before it (``k < k0 + M``; a one-step constant-gain policy is
+  held).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ class Plausibility:
     x_lo: tuple[float, ...]
     x_hi: tuple[float, ...]
     max_std: tuple[float, ...]
+    max_lead_steps: int = 1000
 
     @staticmethod
     def from_robot(
@@ -62,6 +65,7 @@ class Plausibility:
         max_gain: float | None = None,
         max_offset: float | None = None,
         margin: float = 0.1,
+        max_lead_s: float = 10.0,
     ) -> Plausibility:
         """The documented defaults for ``robot`` (a :class:`~evtele.robot.RobotModel`)."""
         m = robot.model
@@ -99,6 +103,7 @@ class Plausibility:
             x_lo=tuple(x_lo.tolist()),
             x_hi=tuple(x_hi.tolist()),
             max_std=tuple(max_std.tolist()),
+            max_lead_steps=int(round(max_lead_s / robot.ts_s)),
         )
 
 
@@ -108,8 +113,8 @@ def policy_problem(F: np.ndarray, r: np.ndarray, k0: int, k: int, lim: Plausibil
     ``None`` if it is plausible. Shapes and finiteness are checked by the caller.
     """
     M = F.shape[0]
-    if k0 > k:
-        return f"starts at k0={k0}, after the current step {k}"
+    if k0 > k + lim.max_lead_steps:
+        return f"starts at k0={k0}, more than {lim.max_lead_steps} steps after the step {k}"
     if M > 1 and k >= k0 + M:
         return f"ended at step {k0 + M - 1}, before the current step {k}"
     g = float(np.max(np.abs(F))) if F.size else 0.0
