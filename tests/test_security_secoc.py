@@ -250,3 +250,20 @@ def test_mac_is_8_bytes_of_aes_cmac_over_data_id_inner_and_full_freshness() -> N
     c = cmac.CMAC(algorithms.AES(k))
     c.update(b"\x10\x01" + inner + struct.pack("<Q", 1))
     assert msg[-MAC_BYTES:] == c.finalize()[:8]
+
+
+def test_the_kind_comes_from_the_type_byte_and_the_mac_binds_it() -> None:
+    from evtele.security.secoc import KIND_OF_TYPE, kind_of
+
+    robot, operator = _pair()
+    for code, kind in KIND_OF_TYPE.items():
+        inner = bytes([2, code]) + bytes(10)
+        tx, rx = (robot, operator) if DATA_IDS[kind].sender == "robot" else (operator, robot)
+        msg = tx.protect(inner, kind)
+        assert kind_of(msg) == kind and rx.verify(msg, kind) == inner
+    # a robot message whose type byte is changed to claim another robot kind: auth_failed
+    msg = bytearray(robot.protect(bytes([2, 0x01]) + bytes(10), "estimate"))
+    msg[1] = 0x04
+    assert kind_of(bytes(msg)) == "receipt_policy"
+    assert _reason(operator, bytes(msg), "receipt_policy") == "auth_failed"
+    assert kind_of(b"\x02\x55" + bytes(20)) is None and kind_of(bytes(5)) is None

@@ -67,6 +67,8 @@ __all__ = [
     "RESERVE_BLOCK",
     "HISTORY",
     "DATA_IDS",
+    "KIND_OF_TYPE",
+    "kind_of",
     "REJECT_REASONS",
     "MessageKind",
     "AuthError",
@@ -108,14 +110,34 @@ def _kinds(*kinds: MessageKind) -> dict[str, MessageKind]:
     return {k.name: k for k in kinds}
 
 
-#: The kinds of protocol v1. The data ids equal the CAN identifiers the kinds
-#: travel on, which makes a trace easy to read; they are independent of them.
+#: The kinds of the protocol's messages. The data ids equal the CAN identifiers
+#: the kinds travel on, which makes a trace easy to read; they are independent
+#: of them.
 DATA_IDS: dict[str, MessageKind] = _kinds(
     MessageKind("estimate", 0x0110, "robot"),
     MessageKind("ack_estimate", 0x0112, "operator"),
+    MessageKind("receipt_estimate", 0x0113, "operator"),
     MessageKind("policy", 0x0120, "operator"),
     MessageKind("ack_policy", 0x0122, "robot"),
+    MessageKind("receipt_policy", 0x0123, "robot"),
 )
+#: message type code (header byte 1 of the inner message) -> kind
+KIND_OF_TYPE: dict[int, str] = {
+    0x01: "estimate",
+    0x02: "policy",
+    0x03: "receipt_estimate",
+    0x04: "receipt_policy",
+    0x81: "ack_estimate",
+    0x82: "ack_policy",
+}
+
+
+def kind_of(data: bytes) -> str | None:
+    """The kind a secured message claims, from byte 1 of its inner message (``None``: none).
+
+    Only a claim: the MAC over the kind's data id decides whether it is true.
+    """
+    return KIND_OF_TYPE.get(data[1]) if len(data) > TRAILER_BYTES + 1 else None
 
 
 class AuthError(WireError):
