@@ -324,6 +324,21 @@ def _connections_to(port: int) -> int:
     return n
 
 
+_WARNED_UNAUTHENTICATED = False
+
+
+def _warn_unauthenticated() -> None:
+    """Say once per process that a CAN run is not authenticated (issue 11)."""
+    global _WARNED_UNAUTHENTICATED
+    if not _WARNED_UNAUTHENTICATED:
+        _WARNED_UNAUTHENTICATED = True
+        print(
+            "evtele: warning: this CAN run is unauthenticated: anyone on the bus can forge "
+            "or replay messages; pass --key FILE (evtele keygen FILE) or --insecure",
+            file=sys.stderr,
+        )
+
+
 def cmd_run(args) -> int:
     from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT
     from evtele.transport.config import guarantees_held, with_link_flags
@@ -333,10 +348,17 @@ def cmd_run(args) -> int:
     task = with_link_flags(args, task, name)
     if args.viz_wait and not args.viz:
         raise ConfigError("--viz-wait needs --viz")
+    key_file = args.key or task.security.get("key_file")
     if name == "can":  # issue 11: nothing on a bus may command an unbounded torque
         from evtele.security.plausibility import require_torque_limits
 
         require_torque_limits(task.load_robot())
+        if key_file is None and not args.insecure:
+            _warn_unauthenticated()
+    if key_file is not None:
+        from evtele.security.keys import load_key_file
+
+        load_key_file(key_file)  # a bad key file fails before anything runs
     out = None if args.out is None else _check_out(args.out)
     on_step = None
     viewer = None
@@ -364,6 +386,7 @@ def cmd_run(args) -> int:
             transport_options=opts,
             out_dir=out,
             on_step=on_step,
+            key_file=key_file,
         )
     except BaseException:
         created.remove()  # a failed run leaves nothing behind
@@ -636,6 +659,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--viz-wait",
         action="store_true",
         help="with --viz: start when a browser connects (or Enter), close on Enter",
+    )
+    p.add_argument(
+        "--key", help="key file (evtele keygen): authenticate every message; or [security] key_file"
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="run over CAN without a key and without the warning that says so",
     )
     p.set_defaults(func=cmd_run)
 

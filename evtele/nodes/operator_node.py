@@ -116,7 +116,9 @@ class OperatorNode:
         receipt_timeout: int = 50,
         segment_steps: int = 0,
         k_end: int | None = None,
+        limits=None,
     ) -> None:
+        self.limits = limits  # evtele.security.plausibility.Plausibility (issue 11)
         self.predictor = predictor
         self.controller = controller
         self.trigger = trigger
@@ -177,7 +179,7 @@ class OperatorNode:
             if not isinstance(msg, EstimateMsg):
                 self.counters.reject("unexpected_type")
                 continue
-            b = belief_from_msg_checked(msg, self.p_check.n, k, self.counters)
+            b = belief_from_msg_checked(msg, self.p_check.n, k, self.counters, self.limits)
             if b is None:
                 continue
             newest = self._adopted_step if best is None else best.k

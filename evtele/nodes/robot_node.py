@@ -102,6 +102,9 @@ class RobotNode:
         control_law: ControlLaw = "predicted",
         wire_image: Callable[[Message], Message] = identity_wire,
         retransmit_after: int = 1,
+        limits=None,
+        watchdog=None,
+        safe_action: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if control_law not in ("predicted", "estimated"):
             raise ConfigError(
@@ -109,6 +112,12 @@ class RobotNode:
             )
         if retransmit_after < 1:
             raise ConfigError(f"retransmit_after={retransmit_after!r} must be >= 1 step")
+        # issue 11: plausibility limits on policies; the watchdog and its safe action
+        # (u = safe_action(x_hat_{k|k})) for steps no valid policy covers
+        self.limits = limits
+        self.watchdog = watchdog
+        self.safe_action = safe_action
+        self.watchdog_reason: str | None = None  # why the last applied_input() used it
         self.estimator = estimator
         self.predictor = predictor
         self.trigger = trigger
@@ -195,7 +204,18 @@ class RobotNode:
         return tuple(out)
 
     def applied_input(self, k: int) -> np.ndarray:
-        """``u_k``: law (19) on the pending copy, or (20) on ``x_hat_{k|k}``."""
+        """``u_k``: law (19) on the pending copy, or (20) on ``x_hat_{k|k}``.
+
+        With a watchdog, a step that no valid policy covers gets the safe
+        action on ``x_hat_{k|k}`` instead (:mod:`evtele.control.safe`); the
+        predictors keep the input the operator can compute, and the
+        estimation trigger sends what the difference costs.
+        """
+        self.watchdog_reason = None
+        if self.watchdog is not None and self.safe_action is not None:
+            self.watchdog_reason = self.watchdog.check(k, self.timeline.policy_at(k))
+            if self.watchdog_reason is not None:
+                return self.safe_action(self.p_hat.mean)
         if self.control_law == "estimated" and self.timeline.policy_at(k) is not None:
             return self.timeline.input(k, self.p_hat.mean)
         return self.timeline.input(k, self.p_pending.mean)
@@ -227,9 +247,13 @@ class RobotNode:
                 self.counters.reject("unexpected_type")
 
     def _on_policy(self, k: int, msg: PolicyMsg, out: list[Message]) -> None:
-        pol = policy_from_msg(msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters)
+        pol = policy_from_msg(
+            msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters, self.limits
+        )
         if pol is None:
             return
+        if self.watchdog is not None:
+            self.watchdog.heard(k)
         k0 = int(msg.k0)
         origin = msg.origin_step
         earlier = self._receipts.get((origin, k0))
@@ -254,6 +278,8 @@ class RobotNode:
             self.counters.reject("unexpected_receipt")
             return
         self.counters.receipts += 1
+        if self.watchdog is not None:
+            self.watchdog.heard(k)
         for step in [s for s in self._unconfirmed if s <= msg.step]:
             del self._unconfirmed[step]
         seen: list[Gaussian] = []

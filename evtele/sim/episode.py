@@ -101,6 +101,7 @@ class EpisodeSetup:
     meta: dict = field(default_factory=dict)
     link: Link | None = None  # None: the ideal link over ``transport``
     joint_limits: tuple[np.ndarray, np.ndarray] | None = None  # (q_min, q_max) [nq], +-inf: none
+    security: Any = None  # evtele.security.session.LinkSecurity of an authenticated run
 
 
 @dataclass
@@ -115,8 +116,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def _est_bytes(link: Link, msgs) -> int:
-    codec = link.transport.codec
-    return sum(codec.encoded_size(m) for m in msgs if isinstance(m, EstimateMsg))
+    return sum(link.transport.wire_size(m) for m in msgs if isinstance(m, EstimateMsg))
 
 
 def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) -> EpisodeResult:
@@ -161,6 +161,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         "in_flight_ctrl": np.zeros(K, dtype=np.int8),
         "retransmit_est": np.zeros(K, dtype=np.int8),
         "predictors_differ": np.zeros(K, dtype=np.int8),
+        "watchdog": np.zeros(K, dtype=np.int8),
     }
     y0 = None
     realized = 0.0
@@ -202,6 +203,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         t_act = t_k + PHASES[2] * ts
         link.submit("robot", rn.receive(k, link.collect("robot", t_act)), t_act)
         u = rn.applied_input(k)
+        A["watchdog"][k] = rn.watchdog_reason is not None
         # log the beliefs after this step's decisions
         p_check_op = ost.p_check
         A["x_hat"][k] = rn.p_hat.mean
@@ -314,6 +316,10 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "desync_unresolved": int(sum(not ev.resolved for ev in events)),
         "steps_in_flight_est": int(A["in_flight_est"].sum()),
         "replan_failed": int(A["replan_failed"].sum()),
+        # issue 11: sent (retransmissions included) and accepted by the receiver
+        "accepted_est": int(op.counters.received),
+        "accepted_ctrl": int(rn.counters.received),
+        "watchdog_steps": int(A["watchdog"].sum()),
     }
     if setup.joint_limits is not None:
         from evtele.control.limits import joint_limit_violation
@@ -361,11 +367,17 @@ def build_setup(
     transport: str = "memory",
     transport_options: dict | None = None,
     link: LinkSettings | None = None,
+    key_file: str | Path | None = None,
+    state_dir: str | Path | None = None,
 ) -> EpisodeSetup:
     """Assemble plant, nodes, controller, transport and link for ``task``.
 
     ``link`` defaults to the task's ``[link]`` section; without one, the
-    memory transport is ideal and the CAN transport timed.
+    memory transport is ideal and the CAN transport timed. ``key_file``
+    (default: the task's ``[security] key_file``) authenticates every message
+    (:mod:`evtele.security`); its freshness state lives in ``state_dir``
+    (default ``<key_file>.state``). The setup's ``security`` must be closed
+    (:func:`run_episode` does).
     """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
     from evtele.control.limits import position_limits, with_joint_limits
@@ -420,11 +432,25 @@ def build_setup(
     opts = dict(transport_options or {})
     opts.setdefault("float_format", task.float_format)
     link_settings = link if link is not None else _default_link(task, transport)
-    tr = create_transport(transport, **opts)
+    key = key_file if key_file is not None else task.security.get("key_file")
+    security = None
+    if key:
+        from evtele.security.session import LinkSecurity
+
+        security = LinkSecurity.from_key_file(key, state_dir=state_dir)
     try:
+        tr = create_transport(transport, **opts)
+    except Exception:
+        if security is not None:
+            security.close()
+        raise
+    try:
+        tr.set_security(security)
         lk = make_link(link_settings, tr, task.ts_s)
     except Exception:
         tr.close()
+        if security is not None:
+            security.close()
         raise
     rn, op = make_nodes(
         lk,
@@ -438,6 +464,8 @@ def build_setup(
         u_min=robot.u_min,
         u_max=robot.u_max,
         control_law=task.control_law,
+        robot_model=robot,
+        security_options=task.security,
     )
     return EpisodeSetup(
         plant=plant,
@@ -454,9 +482,11 @@ def build_setup(
         delta_ctrl=task.delta_ctrl,
         link=lk,
         joint_limits=position_limits(robot),
+        security=security,
         meta={
             "seed": int(seed),
             "replan_period_s": task.replan_period_s,
+            "authenticated": security is not None,
             "link_latency_s": link_settings.latency_s,
             "link_jitter_s": link_settings.jitter_s,
             "link_loss": link_settings.loss,
@@ -492,8 +522,31 @@ def make_nodes(
     u_min: np.ndarray,
     u_max: np.ndarray,
     control_law: str = "predicted",
+    robot_model=None,
+    security_options: dict | None = None,
 ) -> tuple[RobotNode, OperatorNode]:
-    """The two nodes, with the wire image, lead time and timeouts of ``link``."""
+    """The two nodes, with the wire image, lead time and timeouts of ``link``.
+
+    With ``robot_model``, both nodes check what they accept against the
+    plausibility limits of :mod:`evtele.security.plausibility` (overridden by
+    ``security_options``, a task's ``[security]`` table) and the robot has a
+    watchdog with the safe action of :mod:`evtele.control.safe`.
+    """
+    limits = watchdog = safe = None
+    if robot_model is not None:
+        from evtele.control.safe import Watchdog, safe_action
+        from evtele.security.plausibility import Plausibility
+
+        so = security_options or {}
+        limits = Plausibility.from_robot(
+            robot_model, max_gain=so.get("max_gain"), max_offset=so.get("max_offset")
+        )
+        watchdog = Watchdog(robot_model.ts_s, so.get("watchdog_silence_s"))
+        tau = so.get("damping_time_s")
+
+        def safe(x):
+            return safe_action(robot_model, x, damping_time_s=tau)
+
     codec = link.transport.codec
     ts = link.ts_s
 
@@ -515,6 +568,9 @@ def make_nodes(
         control_law=control_law,  # type: ignore[arg-type]
         wire_image=wire_image,
         retransmit_after=max(1, math.ceil(rtt_s / ts) + 2),
+        limits=limits,
+        watchdog=watchdog,
+        safe_action=safe,
     )
     op = OperatorNode(
         predictor_operator,
@@ -524,11 +580,12 @@ def make_nodes(
         u_min=u_min,
         u_max=u_max,
         wire_image=wire_image,
-        encoded_size=codec.encoded_size,
+        encoded_size=link.transport.wire_size,
         lead_steps=lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
         receipt_timeout=max(1, math.ceil((rtt_s + 0.05) / ts) + 5),
         segment_steps=segment_steps_for(link, nx, nu, codec.float_format),
         k_end=getattr(controller, "k_end", None),
+        limits=limits,
     )
     return rn, op
 
@@ -576,13 +633,26 @@ def run_episode(
     out_dir: str | Path | None = None,
     on_step: StepCallback | None = None,
     link: LinkSettings | None = None,
+    key_file: str | Path | None = None,
+    state_dir: str | Path | None = None,
 ) -> EpisodeResult:
-    """Build and run one episode of ``task``; write it to ``out_dir`` if given."""
+    """Build and run one episode of ``task``; write it to ``out_dir`` if given.
+
+    ``key_file``/``state_dir``: see :func:`build_setup`.
+    """
     opts = dict(transport_options or {})
     if transport == "can" and out_dir is not None:
         opts.setdefault("log_path", Path(out_dir) / "can.log")
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-    setup = build_setup(task, seed, transport=transport, transport_options=opts, link=link)
+    setup = build_setup(
+        task,
+        seed,
+        transport=transport,
+        transport_options=opts,
+        link=link,
+        key_file=key_file,
+        state_dir=state_dir,
+    )
     try:
         res = run_closed_loop(setup, on_step=on_step)
         res.summary["versions"] = package_versions()
@@ -592,6 +662,8 @@ def run_episode(
         close = getattr(setup.transport, "close", None)
         if close is not None:
             close()
+        if setup.security is not None:
+            setup.security.close()
     return res
 
 

@@ -19,7 +19,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, ClassVar, Literal, TypeAlias
@@ -233,6 +233,7 @@ class Endpoint(ABC):
         with self._send_lock:
             seq = self._next_seq
             data, received = t.codec.roundtrip(msg, seq)
+            data = t._protect(self.side, data)  # issue 11: every transmission, fresh MAC
             self._next_seq = (seq + 1) & 0xFFFF
             cost = t.link_model.cost(len(data))
             if isinstance(msg, ReceiptMsg):
@@ -277,8 +278,11 @@ class Endpoint(ABC):
     def _on_payload(self, data: bytes) -> None:
         """A complete estimate/policy payload arrived for this endpoint."""
         t = self._transport
+        inner = t._verify(self.side, data)  # authenticate before anything is parsed
+        if inner is None:
+            return
         try:
-            packet = t.codec.unpack(data)
+            packet = t.codec.unpack(inner)
         except WireFormatError as err:
             t.rejections.add(err.reason)
             return
@@ -302,13 +306,17 @@ class Endpoint(ABC):
     def _ack(self, seq: int) -> None:
         t = self._transport
         if t.acks:
-            self._transmit_ack(t.codec.encode(AckMsg(_MSG_TYPE[self.receives], seq)))
+            ack = t.codec.encode(AckMsg(_MSG_TYPE[self.receives], seq))
+            self._transmit_ack(t._protect(self.side, ack))
 
     def _on_ack_bytes(self, data: bytes) -> None:
         """An acknowledgement frame arrived for this endpoint."""
         t = self._transport
+        inner = t._verify(self.side, data)
+        if inner is None:
+            return
         try:
-            packet = t.codec.unpack(data)
+            packet = t.codec.unpack(inner)
         except WireFormatError as err:
             t.rejections.add(err.reason)
             return
@@ -356,10 +364,64 @@ class Transport(ABC):
         self._records: list[SendRecord] = []
         self._endpoints: dict[str, Endpoint] = {}
         self._closed = False
+        self.security: Any = None  # evtele.security.session.LinkSecurity, set_security()
 
     @property
     def acks(self) -> bool:
         return self.link_model.acks
+
+    # ------------------------------------------------ authentication (issue 11)
+    def set_security(self, security: Any) -> None:
+        """Authenticate every message from now on (``interfaces/PROTOCOL.md`` section 16).
+
+        ``security`` is a :class:`~evtele.security.session.LinkSecurity`
+        (``None``: unauthenticated). Call it before the link is built and
+        before anything is sent.
+
+        An authenticated ACK is 20 bytes: on CAN FD one 24-byte frame, on
+        classic CAN no longer one frame. There the acks are turned off; the
+        receipts of protocol v2, authenticated like every message, confirm
+        each estimate and policy instead.
+        """
+        self.security = security
+        if security is not None and not self.link_model.timing.fd and self.link_model.acks:
+            self.link_model = replace(self.link_model, acks=False)
+
+    @property
+    def auth_overhead(self) -> int:
+        """Bytes that authentication adds to every message (0 without a key)."""
+        return 0 if self.security is None else int(self.security.overhead_bytes)
+
+    def wire_size(self, msg: Any) -> int:
+        """Bytes of ``msg`` on the link: the encoded message plus its MAC and freshness."""
+        return self.codec.encoded_size(msg) + self.auth_overhead
+
+    def _protect(self, side: str, data: bytes) -> bytes:
+        sec = self.security
+        if sec is None:
+            return data
+        from evtele.security.secoc import KIND_OF_TYPE
+
+        return sec.side(side).protect(data, KIND_OF_TYPE[data[1]])
+
+    def _verify(self, side: str, data: bytes) -> bytes | None:
+        """The inner message, or ``None`` after counting why it was rejected."""
+        sec = self.security
+        if sec is None:
+            return data
+        from evtele.security.secoc import TRAILER_BYTES, AuthError, kind_of
+
+        ep = sec.side(side)
+        kind = kind_of(data)
+        if kind is None or kind not in ep._receives:
+            # no kind this side receives: no MAC can be valid for it
+            self.rejections.add("malformed" if len(data) <= TRAILER_BYTES + 1 else "auth_failed")
+            return None
+        try:
+            return ep.verify(data, kind)
+        except AuthError as err:
+            self.rejections.add(err.reason)
+            return None
 
     @property
     def float_format(self) -> FloatFormat:

@@ -150,7 +150,7 @@ class Link(ABC):
     def submit(self, side: Side, msgs: tuple[Message, ...] | list[Message], t_s: float) -> None:
         """``side`` hands ``msgs`` to the link at time ``t_s`` (non-decreasing)."""
         for msg in msgs:
-            nbytes = self.transport.codec.encoded_size(msg)
+            nbytes = self.transport.wire_size(msg)
             row = self.log.add(side, _kind(msg), t_s, nbytes)
             self._submit(side, msg, t_s, row)
 
