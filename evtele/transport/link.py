@@ -213,6 +213,7 @@ class Link(ABC):
         out["max_bus_time_ctrl_msg_s"] = float(max(ctrl_bus)) if ctrl_bus else 0.0
         lost = [math.isnan(d) for d in L.delivered_s]
         out["messages_lost"] = int(sum(lost)) + self.physical_losses
+        out["messages_destroyed"] = int(self.physical_losses)  # by the bus, e.g. an attacker
         out["messages_lost_by_kind"] = {
             kind: int(sum(1 for k, x in zip(L.kind, lost, strict=True) if k == kind and x))
             for kind in ("estimate", "policy", "receipt")
