@@ -372,7 +372,7 @@ class Transport(ABC):
 
     # ------------------------------------------------ authentication (issue 11)
     def set_security(self, security: Any) -> None:
-        """Authenticate every message from now on (``interfaces/PROTOCOL.md`` section 16).
+        """Authenticate every message from now on (``interfaces/PROTOCOL.md`` section 18).
 
         ``security`` is a :class:`~evtele.security.session.LinkSecurity`
         (``None``: unauthenticated). Call it before the link is built and
