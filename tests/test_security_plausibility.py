@@ -55,7 +55,7 @@ def test_robot_without_any_limit_gets_the_documented_fallbacks(robot_loader) -> 
         (_policy(gain=-2e6), 0, "implausible"),
         (_policy(offset=1e9), 0, "implausible"),
         (_policy(k0=0, M=5), 5, "implausible"),  # its horizon ended before step 5
-        (_policy(k0=3, M=5), 2, "wrong_step"),  # from the future (v1's node rule)
+        (_policy(k0=1004, M=5), 3, "implausible"),  # takes effect more than 10 s ahead
         (_policy(gain=np.inf), 0, "non_finite"),
         (PolicyMsg(k0=0, F=np.ones((5, 2, 3)), r=np.ones((5, 2))), 0, "wrong_dimension"),
     ],

@@ -1,4 +1,4 @@
-"""The golden vectors of the SecOC profile (interfaces/test_vectors/secoc.json)."""
+"""The golden vectors of the SecOC profile (interfaces/secoc_vectors/secoc.json)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from evtele.security.keys import MasterKey, derive_keys
 from evtele.security.secoc import FreshnessStore, SecOCEndpoint, reconstruct_fv
 
 ROOT = Path(__file__).resolve().parents[1]
-VEC = json.loads((ROOT / "interfaces" / "test_vectors" / "secoc.json").read_text())
+VEC = json.loads((ROOT / "interfaces" / "secoc_vectors" / "secoc.json").read_text())
 
 
 def test_vectors_file_is_current() -> None:

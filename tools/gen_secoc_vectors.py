@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write the golden vectors of the SecOC profile: interfaces/test_vectors/secoc.json.
+"""Write the golden vectors of the SecOC profile: interfaces/secoc_vectors/secoc.json.
 
 Deterministic (a fixed master key, fixed messages and freshness values). The
 file holds the master key, the two derived direction keys, and for each case
@@ -41,7 +41,7 @@ from evtele.security.secoc import (  # noqa: E402
     reconstruct_fv,
 )
 
-OUT = ROOT / "interfaces" / "test_vectors" / "secoc.json"
+OUT = ROOT / "interfaces" / "secoc_vectors" / "secoc.json"
 MASTER = bytes(range(32))
 
 # name, kind, inner message (hex), full freshness value
