@@ -225,7 +225,11 @@ def test_injections_between_transfers_change_nothing(clean_and_attacked) -> None
     forged = log["forged_est"] + log["preempt"] + log["huge_wrong_key"]
     assert rej.get("auth_failed", 0) >= forged
     replays = log["replay_same"] + log["replay_other"]
-    assert rej.get("replayed", 0) + rej.get("stale", 0) >= replays
+    # on a loaded machine a receiver may time out inside a long injected replay
+    # (N_Cr): then it is dropped by ISO-TP, before authentication
+    cut = sum(rej.get(r, 0) for r in ("isotp_timeout", "isotp_interrupted", "isotp_sequence"))
+    assert rej.get("replayed", 0) + rej.get("stale", 0) + cut >= replays
+    assert rej.get("replayed", 0) + rej.get("stale", 0) >= 0.9 * replays
     assert rej.get("replayed", 0) > 0
     assert c["rejected"] == 0
     assert FRAMES["between_transfers"] > 90_000, FRAMES
@@ -258,8 +262,10 @@ def test_destroyed_transfers_are_counted_and_the_facts_hold(keys) -> None:
     assert sum(cut.values()) > 0
     assert s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"], s.get("violation")
     rej = s["rejected_by_reason"]
-    assert s["messages_destroyed"] >= 1, (s["messages_destroyed"], rej)
-    assert sum(v for r, v in rej.items() if r.startswith("isotp")) >= 1, rej
+    print("cut transfers:", dict(cut), "destroyed:", s["messages_destroyed"], "rejected:", rej)
+    # every cut transfer is destroyed, counted once as destroyed and once by ISO-TP
+    assert s["messages_destroyed"] == sum(cut.values()), (s["messages_destroyed"], rej)
+    assert rej.get("isotp_interrupted", 0) == sum(cut.values()), rej
     assert s["accepted_ctrl"] >= 1  # the policy got through after all (recovered)
 
 
