@@ -262,11 +262,26 @@ def test_destroyed_transfers_are_counted_and_the_facts_hold(keys) -> None:
     assert sum(cut.values()) > 0
     assert s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"], s.get("violation")
     rej = s["rejected_by_reason"]
-    print("cut transfers:", dict(cut), "destroyed:", s["messages_destroyed"], "rejected:", rej)
+    print(
+        "cut transfers:",
+        dict(cut),
+        "destroyed:",
+        s["messages_destroyed"],
+        "rejected:",
+        rej,
+        "sent_ctrl:",
+        s["sent_ctrl"],
+        "n_ctrl:",
+        s["n_ctrl"],
+        "accepted_ctrl:",
+        s["accepted_ctrl"],
+    )
     # every cut transfer is destroyed, counted once as destroyed and once by ISO-TP
     assert s["messages_destroyed"] == sum(cut.values()), (s["messages_destroyed"], rej)
     assert rej.get("isotp_interrupted", 0) == sum(cut.values()), rej
-    assert s["accepted_ctrl"] >= 1  # the policy got through after all (recovered)
+    # recovered: every policy decided was accepted in the end, each cut one resent
+    assert s["accepted_ctrl"] == s["n_ctrl"] >= 1
+    assert s["sent_ctrl"] == s["accepted_ctrl"] + s["messages_destroyed"]
 
 
 def test_an_implausible_genuine_policy_is_rejected(keys) -> None:

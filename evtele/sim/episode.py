@@ -319,6 +319,8 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         # issue 11: sent (retransmissions included) and accepted by the receiver
         "accepted_est": int(op.counters.received),
         "accepted_ctrl": int(rn.counters.received),
+        "sent_est": int(rn.counters.sent),  # estimates sent, retransmissions included
+        "sent_ctrl": int(op.counters.sent),  # policies sent, retransmissions included
         "watchdog_steps": int(A["watchdog"].sum()),
     }
     if setup.joint_limits is not None:
