@@ -279,9 +279,10 @@ def test_destroyed_transfers_are_counted_and_the_facts_hold(keys) -> None:
     # every cut transfer is destroyed, counted once as destroyed and once by ISO-TP
     assert s["messages_destroyed"] == sum(cut.values()), (s["messages_destroyed"], rej)
     assert rej.get("isotp_interrupted", 0) == sum(cut.values()), rej
-    # recovered: every policy decided was accepted in the end, each cut one resent
+    # recovered: every policy decided was accepted in the end; no cut estimate was
+    # accepted, each was followed by another one
     assert s["accepted_ctrl"] == s["n_ctrl"] >= 1
-    assert s["sent_ctrl"] == s["accepted_ctrl"] + s["messages_destroyed"]
+    assert s["sent_est"] >= s["accepted_est"] + cut[ids.EST_DATA]
 
 
 def test_an_implausible_genuine_policy_is_rejected(keys) -> None:

@@ -119,7 +119,7 @@ DATA_IDS: dict[str, MessageKind] = _kinds(
     MessageKind("receipt_estimate", 0x0113, "operator"),
     MessageKind("policy", 0x0120, "operator"),
     MessageKind("ack_policy", 0x0122, "robot"),
-    MessageKind("receipt_policy", 0x0123, "robot"),
+    MessageKind("receipt_policy", 0x0118, "robot"),
 )
 #: message type code (header byte 1 of the inner message) -> kind
 KIND_OF_TYPE: dict[int, str] = {
