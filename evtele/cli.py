@@ -661,7 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --viz: start when a browser connects (or Enter), close on Enter",
     )
     p.add_argument(
-        "--key", help="key file (evtele keygen): authenticate every message; or [security] key_file"
+        "--key",
+        help="key file (evtele keygen): authenticate every message; or [security] key_file "
+        "(default: none, unauthenticated)",
     )
     p.add_argument(
         "--insecure",

@@ -59,7 +59,7 @@ def test_every_flag_has_help_and_shows_its_default():
                 assert "default" in (p._get_formatter()._get_help_string(a) or ""), (
                     f"evtele {name} {a.option_strings[0]} does not show its default"
                 )
-        assert "(default: 0)" in text or name in ("robots", "replay", "plot"), name
+        assert "(default: 0)" in text or name in ("robots", "replay", "plot", "keygen"), name
 
 
 def test_seed_is_the_name_everywhere_and_seed0_still_works():
@@ -236,7 +236,7 @@ def test_run_summary_splits_the_final_error_with_units(tmp_path, capsys):
 def test_help_exits_0_for_every_command(flag, capsys):
     for name in _subparsers(build_parser()):
         assert main([name, flag]) == 0
-        assert "default" in capsys.readouterr().out or name == "robots"
+        assert "default" in capsys.readouterr().out or name in ("robots", "keygen")
 
 
 def test_reproduce_exit_code_follows_the_kind_of_check_not_its_wording(monkeypatch, tmp_path):

@@ -28,6 +28,8 @@ and only makes sense with traffic that a healthy link always carries.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from evtele.errors import ConfigError
@@ -35,12 +37,12 @@ from evtele.errors import ConfigError
 __all__ = ["safe_action", "default_damping_time_s", "Watchdog", "policy_covers"]
 
 
-def default_damping_time_s(robot) -> float:
+def default_damping_time_s(robot: Any) -> float:
     """``10 ts_s``, the default ``tau_s`` of :func:`safe_action`."""
     return 10.0 * float(robot.ts_s)
 
 
-def safe_action(robot, x: np.ndarray, *, damping_time_s: float | None = None) -> np.ndarray:
+def safe_action(robot: Any, x: np.ndarray, *, damping_time_s: float | None = None) -> np.ndarray:
     """Gravity compensation plus damping at state ``x [nx]``; returns ``u [nu]``."""
     tau = default_damping_time_s(robot) if damping_time_s is None else float(damping_time_s)
     if not (tau > 0.5 * robot.ts_s) or not np.isfinite(tau):
@@ -54,7 +56,7 @@ def safe_action(robot, x: np.ndarray, *, damping_time_s: float | None = None) ->
     return robot.clip_torque(u)
 
 
-def policy_covers(policy, k: int) -> bool:
+def policy_covers(policy: Any, k: int) -> bool:
     """Whether ``policy`` (``k0``, ``horizon``) defines the input at step ``k``.
 
     A one-step (constant-gain) policy covers every step from its ``k0``; a
@@ -86,7 +88,7 @@ class Watchdog:
     def heard(self, k: int) -> None:
         self.last_heard = int(k)
 
-    def check(self, k: int, policy) -> str | None:
+    def check(self, k: int, policy: Any) -> str | None:
         """``None`` if ``policy`` may run at ``k``; else why the safe action runs instead.
 
         Reasons: ``"no_policy"``, ``"policy_ended"``, ``"policy_not_started"``,

@@ -334,10 +334,10 @@ def _validate_numbers(t: Task, src: str) -> None:
             "triggers.divergence",
             f"{t.divergence!r} is unknown; use one of {sorted(DIVERGENCES)}",
         )
-    for key in SECURITY_POSITIVE:
-        v = t.security.get(key)
-        if v is not None and (not (v > 0) or not math.isfinite(v)):
-            raise _err(src, f"security.{key}", f"must be a finite number > 0, got {v}")
+    for sec_key in SECURITY_POSITIVE:
+        sv = t.security.get(sec_key)
+        if sv is not None and (not (sv > 0) or not math.isfinite(sv)):
+            raise _err(src, f"security.{sec_key}", f"must be a finite number > 0, got {sv}")
     for i, w in enumerate(t.noise_windows):
         key = f"noise.windows[{i}]"
         for name in ("start_s", "end_s", "scale"):
