@@ -146,6 +146,7 @@ def _task_from_args(args):
         delta_ctrl=args.delta_ctrl,
         control_law=args.control_law,
         duration_s=args.duration,
+        policy_encoding=getattr(args, "policy_encoding", None),
     )
 
 
@@ -256,6 +257,13 @@ def _print_summary(s: dict, out: Path | None, arrays: dict | None = None) -> Non
             ),
             ("predictors agree at settled steps", s.get("predictors_agree")),
         ]
+    for p in s.get("policies_sent", []):
+        rows.append(
+            (
+                f"policy at k={p['k']}",
+                f"{p['bytes']} B, bus time {1e3 * p['bus_time_s']:.2f} ms ({p['encoding']})",
+            )
+        )
     rows.append(("rejected messages", s.get("rejected", 0)))
     w = max(len(r[0]) for r in rows)
     for k, v in rows:
@@ -574,6 +582,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         help="input from the predicted (19) or the estimated (20) state (default: task's)",
     )
     p.add_argument("--duration", type=float, help="episode duration, s (default: task's)")
+    _add_policy_encoding(p)
+
+
+def _add_policy_encoding(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--policy-encoding",
+        help="policy encoding: auto (default), full, knots16z, knots16z:0.03, ... "
+        "(overrides the task's [wire] policy_encoding; see PROTOCOL.md section 18)",
+    )
 
 
 def _add_sweep_common(p: argparse.ArgumentParser) -> None:
@@ -590,6 +607,7 @@ def _add_sweep_common(p: argparse.ArgumentParser) -> None:
         help="first seed; runs use seed .. seed+runs-1 (--seed0 is a deprecated alias)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_policy_encoding(p)
 
 
 def _say_none_defaults(p: argparse.ArgumentParser) -> None:

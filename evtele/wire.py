@@ -12,6 +12,11 @@ estimate or policy, the step at which it took effect, and a digest of the
 predictor), which is what keeps the two predictors in step over a link with
 delay and loss.
 
+A POLICY's body is written in one of the encodings of
+:mod:`evtele.policy_codec` (PROTOCOL.md section 18), named by header byte 7:
+``full`` (0, every step) or a compact one that carries the policy at a few
+knots in time.
+
 Every encoded message carries a version byte, a 16-bit sequence number and a
 CRC-32 trailer. Estimates and policies carry their numbers as float32 or
 float64 (a flag in the header); :meth:`Codec.decode` reads either, whatever
@@ -58,6 +63,7 @@ __all__ = [
     "HEADER_SIZE",
     "MAX_U32",
     "REJECT_REASONS",
+    "MAX_COMPACT_HORIZON",
 ]
 
 PROTOCOL_VERSION = 2
@@ -91,7 +97,12 @@ REJECT_REASONS = (
     "reserved",  # a reserved bit or byte is not zero
     "dims",  # nx, nu or the horizon is out of range for the type
     "non_finite",  # a NaN or infinity among the numbers
+    "encoding",  # a POLICY's encoding id (header byte 7) is unknown
+    "body",  # a compact POLICY body breaks its rules (knot gaps, zlib stream)
 )
+
+#: Largest horizon a compact POLICY may announce (a full one is bounded by its size).
+MAX_COMPACT_HORIZON = 1 << 20
 
 
 class WireFormatError(WireError):
@@ -205,12 +216,22 @@ class PolicyMsg:
     ``F`` [M, nu, nx], ``r`` [M, nu]; read-only float64 copies. The input
     limits of :class:`~evtele.control.policies.AffinePolicy` do not travel:
     the robot knows its own.
+
+    ``encoding`` names how the body is written (:mod:`evtele.policy_codec`;
+    ``"full"``: every step, protocol v1's layout). ``x_ref`` [M, nx], the
+    nominal states the policy was designed around, is what compact encodings
+    need besides F and r; it does not travel as such. ``body`` is the compact
+    body as it is on the wire: a decoded compact message keeps it, so that it
+    re-encodes to the same bytes. Equality compares ``k0``, ``F`` and ``r``.
     """
 
     k0: int
     F: np.ndarray
     r: np.ndarray
     origin: int | None = None  # a segment: the decision step of the policy it belongs to
+    encoding: str = "full"
+    x_ref: np.ndarray | None = None
+    body: bytes | None = None
 
     def __post_init__(self) -> None:
         if self.origin is not None:
@@ -229,6 +250,11 @@ class PolicyMsg:
             raise DimensionError(f"r must have shape [{M}, {nu}], got {r.shape}")
         object.__setattr__(self, "F", F)
         object.__setattr__(self, "r", r)
+        if self.x_ref is not None:
+            x_ref = _frozen_array(self.x_ref, "x_ref")
+            if x_ref.ndim != 2 or x_ref.shape[0] < M or x_ref.shape[1] != nx:
+                raise DimensionError(f"x_ref must have shape [>= {M}, {nx}], got {x_ref.shape}")
+            object.__setattr__(self, "x_ref", x_ref[:M])
 
     @property
     def horizon(self) -> int:
@@ -411,6 +437,17 @@ class Codec:
             k0 = _check_uint(msg.k0, "k0", MAX_U32)
             M, nu, nx = msg.F.shape
             _check_uint(M, "horizon", MAX_U32)
+            if msg.body is not None or msg.encoding != "full":
+                wire_id, pbody = self._compact_body(msg)
+                cflags = 0 if msg.origin is None else _FLAG_SEGMENT
+                out = _HEADER.pack(
+                    PROTOCOL_VERSION, MsgType.POLICY, seq, cflags, nx, nu, wire_id, k0
+                )
+                out += _U32.pack(M)
+                if msg.origin is not None:
+                    out += _U32.pack(msg.origin)
+                out += pbody
+                return out + _U32.pack(crc32(out))
             if msg.origin is not None:
                 flags |= _FLAG_SEGMENT
             head = _HEADER.pack(PROTOCOL_VERSION, MsgType.POLICY, seq, flags, nx, nu, 0, k0)
@@ -431,8 +468,39 @@ class Codec:
         out = head + raw.tobytes()
         return out + _U32.pack(crc32(out))
 
+    def _compact_body(self, msg: PolicyMsg) -> tuple[int, bytes]:
+        """(encoding id, body) of a compact policy: its kept body, or a fresh encoding."""
+        from evtele import policy_codec
+
+        if msg.horizon > MAX_COMPACT_HORIZON:
+            raise WireFormatError(
+                f"a compact policy covers at most {MAX_COMPACT_HORIZON} steps", reason="dims"
+            )
+        if msg.body is not None:
+            return policy_codec.wire_id_of(msg.encoding), msg.body
+        enc = policy_codec.make_encoding(msg.encoding)
+        return enc.wire_id, enc.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
+
+    def preview(self, msg: PolicyMsg, encoding) -> PolicyMsg:
+        """``msg`` as a peer decodes it when written with ``encoding`` (a PolicyEncoding).
+
+        A compact result keeps its body, so sending it puts exactly these
+        numbers on the robot.
+        """
+        from evtele import policy_codec
+
+        if encoding.wire_id == 0:
+            plain = PolicyMsg(msg.k0, msg.F, msg.r, msg.origin)
+            decoded = self.decode(self.encode(plain, 0))
+            assert isinstance(decoded, PolicyMsg)
+            return decoded
+        body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
+        F, r = policy_codec.decode_body(encoding.wire_id, body, msg.horizon, msg.nu, msg.nx)
+        name = policy_codec.encoding_name(encoding.wire_id)
+        return PolicyMsg(msg.k0, F, r, origin=msg.origin, encoding=name, body=body)
+
     def encoded_size(self, msg: Message) -> int:
-        """Bytes :meth:`encode` produces for ``msg`` (without encoding it)."""
+        """Bytes :meth:`encode` produces for ``msg`` (a fresh compact policy is encoded)."""
         if isinstance(msg, AckMsg):
             return ACK_SIZE
         if isinstance(msg, ReceiptMsg):
@@ -440,6 +508,12 @@ class Codec:
         if isinstance(msg, EstimateMsg):
             return estimate_size(msg.nx, self.float_format)
         if isinstance(msg, PolicyMsg):
+            if msg.body is not None:
+                head = _POLICY_HEADER_SIZE if msg.origin is None else _SEGMENT_HEADER_SIZE
+                return head + len(msg.body) + CRC_SIZE
+            if msg.encoding != "full":
+                return len(self.encode(msg, 0))
+            return policy_size(msg.nx, msg.nu, msg.horizon, self.float_format)
             return policy_size(
                 msg.nx, msg.nu, msg.horizon, self.float_format, msg.origin is not None
             )
@@ -507,6 +581,8 @@ class Codec:
                 f"{n} bytes is shorter than a {msg_type.name} header", reason="truncated"
             )
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
+        if msg_type == MsgType.POLICY and reserved:  # byte 7 of a POLICY: its encoding id
+            return self._unpack_compact(data, seq, flags, nx, nu, reserved, step)
         allowed = _FLAG_FLOAT64 | (_FLAG_SEGMENT if msg_type == MsgType.POLICY else 0)
         segment = bool(flags & _FLAG_SEGMENT) and msg_type == MsgType.POLICY
         if segment and n < _SEGMENT_HEADER_SIZE + CRC_SIZE:
@@ -560,3 +636,32 @@ class Codec:
             F = per_step[:, : nu * nx].reshape(M, nu, nx)
             msg = PolicyMsg(step, F, per_step[:, nu * nx :], origin)
         return Packet(msg, msg_type, seq, fmt, n)
+
+    def _unpack_compact(
+        self, data: bytes, seq: int, flags: int, nx: int, nu: int, wire_id: int, k0: int
+    ) -> Packet:
+        from evtele import policy_codec
+
+        if flags & ~_FLAG_SEGMENT:
+            raise WireFormatError(
+                f"a compact policy has flags 0 or 2 (segment), got {flags:#04x}", reason="reserved"
+            )
+        segment = bool(flags & _FLAG_SEGMENT)
+        offset = _SEGMENT_HEADER_SIZE if segment else _POLICY_HEADER_SIZE
+        if len(data) < offset + CRC_SIZE:
+            raise WireFormatError(
+                f"{len(data)} bytes is shorter than a segment header", reason="truncated"
+            )
+        name = policy_codec.encoding_name(wire_id)
+        (M,) = _U32.unpack_from(data, HEADER_SIZE)
+        if nx == 0 or nu == 0 or not 1 <= M <= MAX_COMPACT_HORIZON:
+            raise WireFormatError(
+                f"a compact policy needs nx, nu >= 1 and 1 <= M <= {MAX_COMPACT_HORIZON}, "
+                f"got nx={nx}, nu={nu}, M={M}",
+                reason="dims",
+            )
+        origin = _U32.unpack_from(data, _POLICY_HEADER_SIZE)[0] if segment else None
+        body = data[offset : len(data) - CRC_SIZE]
+        F, r = policy_codec.decode_body(wire_id, body, M, nu, nx)
+        msg = PolicyMsg(k0, F, r, origin=origin, encoding=name, body=body)
+        return Packet(msg, MsgType.POLICY, seq, "float32", len(data))

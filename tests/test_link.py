@@ -29,6 +29,8 @@ DATA = Path(__file__).parent / "data"
 
 
 def _paper(**over):
+    # protocol v1's full policies: the golden arrays and the bus times here are of that encoding
+    over.setdefault("policy_encoding", "full")
     return load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml").with_overrides(**over)
 
 

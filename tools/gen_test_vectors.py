@@ -7,7 +7,9 @@ For each vector NAME:
 - ``NAME.classic.frames`` / ``NAME.fd.frames``: every frame of the exchange on
   the bus in order (data frames, the receiver's flow control, its ack), one per
   line in candump syntax (``110#...`` classic, ``110##1...`` CAN FD with BRS);
-- ``vectors.json``: the header fields and decoded values of every vector.
+- ``vectors.json``: the header fields and decoded values of every vector;
+- ``policy_encodings.json``: the same for the compact policy encodings
+  (PROTOCOL.md section 18), with their knots and knot values.
 
 The float32 vectors use values that float32 holds exactly, so the JSON
 numbers are the decoded values; the float64 vectors use arbitrary doubles
@@ -30,6 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from evtele import policy_codec  # noqa: E402
 from evtele.transport import ids  # noqa: E402
 from evtele.transport.segmentation import IsoTpProfile  # noqa: E402
 from evtele.wire import (  # noqa: E402
@@ -230,7 +233,109 @@ def generate(out: Path) -> list[Path]:
         json.dumps({"protocol_version": PROTOCOL_VERSION, "vectors": index}, indent=1) + "\n"
     )
     written.append(index_path)
+    written += _generate_compact(out)
     return written
+
+
+def _compact_vectors() -> list[tuple[str, int, int, np.ndarray, np.ndarray, int, int, int]]:
+    """(name, encoding id, k0, knots [N], knot values [N, S], nu, nx, seq), fixed forever."""
+    # knots32: nx=2, nu=1 (S = 5), M=5, knots at 0, 2, 4; F, u_bar, x_bar per knot
+    v32 = np.array(
+        [
+            [-1.5, 0.25, 0.5, 0.125, -0.75],
+            [-2.0, 0.5, 0.375, 0.25, -0.5],
+            [-8.0, 1.0, 0.0, 0.5, 0.0],
+        ]
+    )
+    # knots16: nx=4, nu=2 (S = 14), M=41, 20 knots in two blocks, gaps 1..3
+    gaps16 = [1, 2, 3, 2, 1, 3, 2, 2, 1, 3, 2, 2, 1, 3, 2, 2, 3, 2, 3]
+    t16 = np.concatenate([[0], np.cumsum(gaps16)])
+    n = np.arange(20)[:, None]
+    s = np.arange(14)[None, :]
+    v16 = np.sin(0.3 * n + 0.7 * s) * (1.0 + s) + 0.01 * n * n
+    v16[:, 0] = np.where(n[:, 0] % 2, 65535.0, 0.0) / 100.0  # deltas wrap around 2^16
+    # knots8z: nx=4, nu=2, M=200, 5 knots; the gains grow tenfold towards the end
+    t8 = np.array([0, 80, 150, 190, 199])
+    v8 = np.cos(0.5 * np.arange(5)[:, None] - 0.2 * s) * np.array([1, 2, 4, 10, 30.0])[:, None]
+    return [
+        ("policy_knots32_nx2_nu1_m5", 0x01, 1000, np.array([0, 2, 4]), v32, 1, 2, 5),
+        ("policy_knots16_nx4_nu2_m41", 0x02, 1960, t16, v16, 2, 4, 6),
+        ("policy_knots8z_nx4_nu2_m200", 0x83, 1800, t8, v8, 2, 4, 7),
+    ]
+
+
+def _generate_compact(out: Path) -> list[Path]:
+    import struct
+    import zlib
+
+    written: list[Path] = []
+    index = []
+    for name, wire_id, k0, knots, values, nu, nx, seq in _compact_vectors():
+        bits = {1: 32, 2: 16, 3: 8}[wire_id & 0x7F]
+        body = policy_codec._pack_knots(values, knots, bits)
+        if wire_id & 0x80:
+            body = zlib.compress(body, 9)
+        M = int(knots[-1]) + 1
+        head = struct.pack(
+            "<BBHBBBBII", PROTOCOL_VERSION, MsgType.POLICY, seq, 0, nx, nu, wire_id, k0, M
+        )
+        data = head + body
+        data += struct.pack("<I", crc32(data))
+        packet = Codec().unpack(data)
+        msg = packet.msg
+        assert isinstance(msg, PolicyMsg) and Codec().encode(msg, seq) == data
+        (out / f"{name}.hex").write_text(_hex_lines(data))
+        written.append(out / f"{name}.hex")
+        raw = zlib.decompress(body) if wire_id & 0x80 else body
+        decoded_values = _knot_values(raw, len(knots), nu * nx + nu + nx, bits)
+        entry: dict[str, object] = {
+            "name": name,
+            "file": f"{name}.hex",
+            "msg_type": "POLICY",
+            "encoding": policy_codec.ENCODING_IDS[wire_id],
+            "encoding_id": wire_id,
+            "seq": seq,
+            "size": len(data),
+            "body_size_inflated": len(raw),
+            "crc32": f"{crc32(data[:-4]):08x}",
+        }
+        for bus, fd in (("classic", False), ("fd", True)):
+            lines = _exchange(MsgType.POLICY, data, seq, fd)
+            path = out / f"{name}.{bus}.frames"
+            path.write_text("\n".join(lines) + "\n")
+            written.append(path)
+            entry[f"frames_{bus}"] = {"file": path.name, "count": len(lines)}
+        entry["fields"] = {
+            "k0": k0,
+            "horizon": M,
+            "nx": nx,
+            "nu": nu,
+            "knots": knots.tolist(),
+            "knot_values": decoded_values,
+            "F": msg.F.tolist(),
+            "r": msg.r.tolist(),
+        }
+        index.append(entry)
+    path = out / "policy_encodings.json"
+    path.write_text(
+        json.dumps({"protocol_version": PROTOCOL_VERSION, "vectors": index}, indent=1) + "\n"
+    )
+    written.append(path)
+    return written
+
+
+def _knot_values(raw: bytes, N: int, S: int, bits: int) -> list[list[float]]:
+    """v[s][n] of a knots body, per PROTOCOL.md 18.2 (as the JSON documents them)."""
+    off = 4 + 2 * (N - 1)
+    if bits == 32:
+        v = np.frombuffer(raw, "<f4", S * N, off).astype(float).reshape(S, N)
+        return v.tolist()
+    nb = -(-N // 16)
+    sc = np.frombuffer(raw, "<f4", 2 * S * nb, off).astype(float).reshape(S, nb, 2)
+    d = np.frombuffer(raw, "<u2" if bits == 16 else "u1", S * N, off + 8 * S * nb)
+    q = np.cumsum(d.astype(np.int64).reshape(S, N), axis=1) % (1 << bits)
+    b = np.arange(N) // 16
+    return (sc[:, b, 0] + sc[:, b, 1] * q).tolist()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -406,8 +406,11 @@ def reproduce_main(args) -> int:
     from evtele.transport.config import with_link_flags
 
     linked = with_link_flags(args, paper_task())
+    encoding = getattr(args, "policy_encoding", None)
+    if encoding is not None:
+        linked = linked.with_overrides(policy_encoding=encoding)
     res = reproduce(
-        task=None if linked.link is None else linked,
+        task=None if linked.link is None and encoding is None else linked,
         runs=args.runs,
         out_dir=args.out,
         jobs=args.jobs,

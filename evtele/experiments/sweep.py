@@ -517,7 +517,7 @@ def sweep_main(args) -> int:
 
     task = with_link_flags(
         args, resolve_task(args.task, args.duration, getattr(args, "robot", None))
-    )
+    ).with_overrides(policy_encoding=getattr(args, "policy_encoding", None))
     res = run_sweep(
         task,
         axes=axes,

@@ -63,14 +63,18 @@ def belief_from_msg_checked(msg, n: int, k: int, counters: NodeCounters) -> Gaus
     return Gaussian(mean, cov, int(msg.step))
 
 
-def policy_msg(policy, origin: int | None = None) -> PolicyMsg:
+def policy_msg(policy, origin: int | None = None, x_ref: np.ndarray | None = None) -> PolicyMsg:
     """Any policy with per-step ``F [M, nu, nx]`` and ``r [M, nu]`` (eq. 10).
 
     With ``origin`` (the decision step of the policy it belongs to) the
-    message is a segment (PROTOCOL.md, section 5).
+    message is a segment (PROTOCOL.md, section 5). ``x_ref [>= M, nx]``: the
+    nominal states the policy was designed around, which compact encodings
+    use (:mod:`evtele.policy_codec`).
     """
     F, r = affine_arrays(policy)
-    return PolicyMsg(k0=int(policy.k0), F=F, r=r, origin=origin)
+    if x_ref is not None and (np.ndim(x_ref) != 2 or np.shape(x_ref)[0] < F.shape[0]):
+        x_ref = None
+    return PolicyMsg(k0=int(policy.k0), F=F, r=r, origin=origin, x_ref=x_ref)
 
 
 def affine_arrays(policy) -> tuple[np.ndarray, np.ndarray]:

@@ -70,6 +70,7 @@ class ControlDecision:
     bytes_sent: int  # encoded size of the policy sent (0 if none)
     iterations: int
     k_valid: int = -1  # first step of the policy sent (-1 if none)
+    encoding: str = "full"  # the encoding of pi_k, sent or not (what ``auto`` picked)
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,11 @@ class OperatorNode:
         receipt_timeout: int = 50,
         segment_steps: int = 0,
         k_end: int | None = None,
+        policy_selector=None,
+        codec=None,
     ) -> None:
+        self.selector = policy_selector  # a PolicySelector; None: the full encoding
+        self.codec = codec  # the link's Codec, for compact encodings
         self.predictor = predictor
         self.controller = controller
         self.trigger = trigger
@@ -244,6 +249,11 @@ class OperatorNode:
                 trial.add(k, part.k0, part.k0, part)
             candidate = self._executed(trial, k, k_end, new)
         J_new = float(self.controller.cost_of(candidate, k, x))
+        compact: list[PolicyMsg] | None = None
+        encoding = "full"
+        if self.selector is not None and not self.selector.is_full and parts:
+            # encode before the trigger: (17) compares what the robot would run with what it runs
+            compact, encoding, J_new = self._compact(k, x, new, parts, k_end, J_new)
         gamma, d = self.trigger.decide(J_new, J_old)
         if gamma and not parts:
             gamma = False  # it could only take effect after the horizon
@@ -252,8 +262,9 @@ class OperatorNode:
             segmented = self.segment_steps > 0
             due = k
             total = 0
-            for part in parts:
-                msg = self.wire_image(policy_msg(part, origin=k if segmented else None))
+            for i, part in enumerate(parts):
+                raw = policy_msg(part, origin=k if segmented else None) if compact is None else None
+                msg = self.wire_image(raw if compact is None else compact[i])
                 assert isinstance(msg, PolicyMsg)
                 size = self.encoded_size(msg) if self.encoded_size is not None else 0
                 nbytes += size
@@ -280,7 +291,73 @@ class OperatorNode:
         last_res = getattr(self.controller, "last_result", None)
         iters = int(getattr(last_res, "iterations", 0)) if last_res is not None else 0
         kv = k_valid if gamma else -1
-        return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv)
+        return ControlDecision(k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv, encoding)
+
+    def _compact(self, k: int, x: np.ndarray, new, parts, k_end: int, J_full: float):
+        """(decoded compact messages, their encodings, J of what the robot would run with them).
+
+        Each part (segment) is encoded with its nominal states by the
+        selector; J is evaluated on the timeline with the decoded parts.
+        """
+        from evtele.wire import Codec
+
+        codec = self.codec if self.codec is not None else Codec()
+        last = getattr(self.controller, "last_result", None)
+        xs = None
+        if last is not None and getattr(last, "policy", None) is new:
+            xs = np.asarray(last.xs)
+        segmented = self.segment_steps > 0
+        chosen: list[PolicyMsg] = []
+        names: list[str] = []
+
+        def run_with(decoded_parts) -> float:
+            if (
+                len(decoded_parts) == 1
+                and len(parts) == 1
+                and parts[0].k0 == k
+                and not len(self.timeline)
+            ):
+                return float(self.controller.cost_of(decoded_parts[0], k, x))
+            trial = self.timeline.copy()
+            for p in decoded_parts:
+                trial.add(k, p.k0, p.k0, p)
+            return float(self.controller.cost_of(self._executed(trial, k, k_end, new), k, x))
+
+        done: list = []
+        for i, part in enumerate(parts):
+            j = part.k0 - k
+            x_ref = None if xs is None else xs[j : j + part.horizon]
+            msg = policy_msg(part, origin=k if segmented else None, x_ref=x_ref)
+
+            def J_of(m, i=i) -> float:
+                dec = policy_from_wire(m, self.u_min, self.u_max)
+                return run_with([*done, dec, *parts[i + 1 :]])
+
+            sel = self.selector.select(msg, codec, J_of, J_full)
+            chosen.append(sel.msg)
+            names.append(sel.encoding)
+            done.append(policy_from_wire(sel.msg, self.u_min, self.u_max))
+        J = run_with(done)
+        return chosen, ",".join(dict.fromkeys(names)), J
+
+    def _wire_size(self, part, k: int, new, origin: int | None = None) -> int:
+        """Bytes ``part`` of ``new`` takes on the wire in the encoding it will be sent in
+        (``auto``: as ``knots16z``, its usual pick, for the lead estimate)."""
+        assert self.encoded_size is not None
+        if self.selector is None or self.selector.is_full:
+            return self.encoded_size(policy_msg(part, origin=origin))
+        from evtele.policy_codec import make_encoding
+        from evtele.wire import Codec
+
+        last = getattr(self.controller, "last_result", None)
+        x_ref = None
+        if last is not None and getattr(last, "policy", None) is new:
+            j = part.k0 - k
+            x_ref = np.asarray(last.xs)[j : j + part.horizon]
+        name = "knots16z" if self.selector.encoding == "auto" else self.selector.encoding
+        codec = self.codec if self.codec is not None else Codec()
+        msg = codec.preview(policy_msg(part, origin=origin, x_ref=x_ref), make_encoding(name))
+        return self.encoded_size(msg)
 
     def _plan(self, k: int, new: Policy) -> tuple[int, list[AffinePolicy]]:
         """The first step the new policy can take effect at, and its parts to send."""
@@ -288,14 +365,15 @@ class OperatorNode:
         lead = 0
         if self.lead_steps is not None and self.encoded_size is not None:
             # the lead for the whole policy, then for the part from there on (shorter)
-            lead = max(0, int(self.lead_steps(k, self.encoded_size(policy_msg(new)))))
+            # (a compact policy is sized as it will be sent, so it takes effect sooner)
+            lead = max(0, int(self.lead_steps(k, self._wire_size(new, k, new))))
             if 0 < lead < new.horizon:
-                tail = policy_msg(_tail(new, k + lead))
-                lead = max(0, int(self.lead_steps(k, self.encoded_size(tail))))
+                tail = _tail(new, k + lead)
+                lead = max(0, int(self.lead_steps(k, self._wire_size(tail, k, new))))
             if self.segment_steps:
                 # segments go earliest first: the first must be there by k_valid, segment i
                 # by k_valid + i S; the stream's lead is the worst of these
-                size = self.encoded_size(policy_msg(_tail(new, k, self.segment_steps), origin=k))
+                size = self._wire_size(_tail(new, k, self.segment_steps), k, new, origin=k)
                 lead = 0
                 n_parts = -(-max(1, new.horizon) // self.segment_steps)
                 for i in range(n_parts):

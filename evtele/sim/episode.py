@@ -152,6 +152,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         "J_new": np.empty(C),
         "ilqg_iterations": np.zeros(C, dtype=np.int64),
         "bytes_ctrl_msg": np.zeros(C, dtype=np.int64),
+        "policy_encoding": np.full(C, "", dtype="<U24"),
         "x_goal": np.asarray(setup.x_goal, dtype=float),
         "ts_s": np.asarray(setup.ts_s),
         "k_valid_ctrl": np.full(C, -1, dtype=np.int64),
@@ -193,6 +194,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
             A["ilqg_iterations"][c] = dec.iterations
             A["bytes_ctrl_msg"][c] = dec.bytes_sent
             A["k_valid_ctrl"][c] = dec.k_valid
+            A["policy_encoding"][c] = dec.encoding
             ctrl_sent = dec.gamma
             c += 1
         # 5. robot: take policies (15) and receipts, compute u_k (19)/(20)
@@ -310,6 +312,8 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "desync_max_steps": int(max((ev.steps for ev in events), default=0)),
         "desync_unresolved": int(sum(not ev.resolved for ev in events)),
         "steps_in_flight_est": int(A["in_flight_est"].sum()),
+        "policy_encodings_sent": _count(A["policy_encoding"][A["gamma_ctrl"] == 1]),
+        "policies_sent": _policies_sent(A, link),
     }
     s.update(setup.meta)
     s.update(link.stats(K * setup.ts_s))
@@ -341,6 +345,27 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
     return s
 
 
+def _count(names: np.ndarray) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for n in names.tolist():
+        out[n] = out.get(n, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _policies_sent(A, link: Link) -> list[dict[str, Any]]:
+    """Each policy sent: its decision step, bytes, modelled bus time (acks included), encoding."""
+    model = link.transport.link_model
+    return [
+        {
+            "k": int(A["ctrl_steps"][c]),
+            "bytes": int(A["bytes_ctrl_msg"][c]),
+            "bus_time_s": float(model.cost(int(A["bytes_ctrl_msg"][c])).bus_time_s),
+            "encoding": str(A["policy_encoding"][c]),
+        }
+        for c in np.flatnonzero(A["gamma_ctrl"])
+    ]
+
+
 # ---------------------------------------------------------------- from a task
 def _diag(std) -> np.ndarray:
     return np.diag(np.square(np.asarray(std, dtype=float)))
@@ -360,6 +385,7 @@ def build_setup(
     memory transport is ideal and the CAN transport timed.
     """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
+    from evtele.policy_codec import PolicySelector
     from evtele.transport import create_transport
 
     robot = task.load_robot()
@@ -423,6 +449,7 @@ def build_setup(
         u_min=robot.u_min,
         u_max=robot.u_max,
         control_law=task.control_law,
+        policy_selector=PolicySelector(task.policy_encoding, task.policy_tolerance),
     )
     return EpisodeSetup(
         plant=plant,
@@ -452,6 +479,8 @@ def build_setup(
             "transport": transport,
             "control_law": task.control_law,
             "float_format": task.float_format,
+            "policy_encoding": task.policy_encoding,
+            "policy_tolerance": task.policy_tolerance,
         },
     )
 
@@ -476,6 +505,7 @@ def make_nodes(
     u_min: np.ndarray,
     u_max: np.ndarray,
     control_law: str = "predicted",
+    policy_selector=None,
 ) -> tuple[RobotNode, OperatorNode]:
     """The two nodes, with the wire image, lead time and timeouts of ``link``."""
     codec = link.transport.codec
@@ -513,6 +543,8 @@ def make_nodes(
         receipt_timeout=max(1, math.ceil((rtt_s + 0.05) / ts) + 5),
         segment_steps=segment_steps_for(link, nx, nu, codec.float_format),
         k_end=getattr(controller, "k_end", None),
+        policy_selector=policy_selector,
+        codec=codec,
     )
     return rn, op
 

@@ -71,6 +71,13 @@ EPISODE_ARRAYS: tuple[Field, ...] = (
     A("J_new", "[C]", "cost", "J_π_k(k, x̌_k) of the new policy"),
     A("ilqg_iterations", "[C]", "-", "iLQG iterations of each replan", "int64"),
     A("bytes_ctrl_msg", "[C]", "byte", "bytes of the policy message sent (0: none)", "int64"),
+    A(
+        "policy_encoding",
+        "[C]",
+        "-",
+        "encoding of the new policy at each decision, sent or not (what auto picked)",
+        "<U24",
+    ),
     A("x_goal", "[nx]", _STATE, "goal state"),
     A("ts_s", "[]", "s", "sampling time Ts"),
     # the link (issue 10): per step, then per message (M messages on the link)
@@ -151,6 +158,15 @@ SUMMARY_KEYS: tuple[Field, ...] = (
     S("transport", "str", "-", "transport name (memory, can)"),
     S("control_law", "str", "-", "predicted (19) or estimated (20)"),
     S("float_format", "str", "-", "numbers on the wire"),
+    S("policy_encoding", "str", "-", "the task's policy encoding (auto, full, knots16z, ...)"),
+    S("policy_tolerance", "float", "-", "relative J tolerance auto uses"),
+    S("policy_encodings_sent", "dict", "message", "policies sent per encoding"),
+    S(
+        "policies_sent",
+        "list",
+        "-",
+        "per policy sent: decision step k, bytes, modelled bus time_s (acks included), encoding",
+    ),
     S("rejected", "int", "message", "messages rejected by the transport and the nodes"),
     S("rejected_by_node", "dict", "message", "rejections per node and reason"),
     S("rejected_by_reason", "dict", "message", "transport rejections per reason", required=_T),
@@ -281,6 +297,7 @@ _JSON_TYPES: dict[str, tuple[type, ...]] = {
     "bool": (bool,),
     "str": (str,),
     "dict": (dict,),
+    "list": (list,),
 }
 
 

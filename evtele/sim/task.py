@@ -81,6 +81,8 @@ class Task:
     state_weights: tuple[float, ...] | None = None  # running (x - x_goal) weights; None: 0
     float_format: str = "float32"
     link: LinkSettings | None = None  # the [link] section; None: ideal on memory, timed on CAN
+    policy_encoding: str = "auto"  # evtele.policy_codec.DEFAULT_POLICY_ENCODING
+    policy_tolerance: float = 1e-4  # evtele.policy_codec.DEFAULT_POLICY_TOLERANCE
     source: str = ""
     description: str = ""
 
@@ -148,7 +150,11 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "tol_grad": (False, "float"),
         "reg_init": (False, "float"),
     },
-    "wire": {"float_format": (False, "str")},
+    "wire": {
+        "float_format": (False, "str"),
+        "policy_encoding": (False, "str"),
+        "policy_tolerance": (False, "float"),
+    },
     "link": {
         "model": (False, "str"),
         "latency_s": (False, "float"),
@@ -315,6 +321,14 @@ def _validate_numbers(t: Task, src: str) -> None:
         raise _err(
             src, "wire.float_format", f"{t.float_format!r} is unknown; use 'float32' or 'float64'"
         )
+    from evtele.policy_codec import check_encoding_name
+
+    try:
+        check_encoding_name(t.policy_encoding)
+    except EvteleError as err:
+        raise _err(src, "wire.policy_encoding", str(err)) from None
+    if not (math.isfinite(t.policy_tolerance) and t.policy_tolerance >= 0):
+        raise _err(src, "wire.policy_tolerance", f"must be >= 0, got {t.policy_tolerance}")
     from evtele.divergence import DIVERGENCES
 
     if t.divergence not in DIVERGENCES:
@@ -500,6 +514,8 @@ def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> T
         solver={k.split(".", 1)[1]: val for k, val in v.items() if k.startswith("solver.")},
         float_format=v.get("wire.float_format", "float32"),
         link=_link_settings(src, v),
+        policy_encoding=v.get("wire.policy_encoding", "auto"),
+        policy_tolerance=v.get("wire.policy_tolerance", 1e-4),
         source=src,
     )
     _validate_numbers(t, src)
