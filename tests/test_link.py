@@ -29,6 +29,8 @@ DATA = Path(__file__).parent / "data"
 
 
 def _paper(**over):
+    # protocol v1's full policies: the golden arrays and the bus times here are of that encoding
+    over.setdefault("policy_encoding", "full")
     return load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml").with_overrides(**over)
 
 
@@ -141,7 +143,7 @@ def test_ideal_link_reproduces_the_v1_episodes_bit_for_bit() -> None:
 
 
 # ------------------------------------------------------------- timed, lossless
-def test_timed_can_paper_scenario_first_policy_takes_bus_time_robot_waits_with_zero_torque():
+def test_timed_can_paper_scenario_first_policy_takes_bus_time_robot_waits_on_its_watchdog():
     res = run_episode(_paper(), 0, link=LinkSettings("timed"))
     a, s = res.arrays, res.summary
     pol = np.flatnonzero(a["msg_kind"] == 1)
@@ -151,7 +153,8 @@ def test_timed_can_paper_scenario_first_policy_takes_bus_time_robot_waits_with_z
     assert np.all(lat[~np.isnan(lat)] >= bus[~np.isnan(lat)] - 1e-12)
     k_valid = a["k_valid_ctrl"][0]
     assert a["msg_delivered_step"][first] < k_valid  # it arrives before it is due
-    assert np.all(a["u"][:k_valid] == 0.0) and np.any(a["u"][k_valid] != 0.0)
+    # until then the robot has no policy: its watchdog applies the safe action (issue 11)
+    assert np.all(a["watchdog"][:k_valid] == 1) and not np.any(a["watchdog"][k_valid:])
     assert s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"]
     assert s["late_policies"] == 0 and s["messages_lost"] == 0
     assert s["latency_ctrl_s_max"] == pytest.approx(a["msg_latency_s"][first])

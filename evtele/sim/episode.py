@@ -154,6 +154,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         "ilqg_iterations": np.zeros(C, dtype=np.int64),
         "replan_failed": np.zeros(C, dtype=np.int8),
         "bytes_ctrl_msg": np.zeros(C, dtype=np.int64),
+        "policy_encoding": np.full(C, "", dtype="<U24"),
         "x_goal": np.asarray(setup.x_goal, dtype=float),
         "ts_s": np.asarray(setup.ts_s),
         "k_valid_ctrl": np.full(C, -1, dtype=np.int64),
@@ -197,6 +198,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
             A["replan_failed"][c] = dec.replan_failed
             A["bytes_ctrl_msg"][c] = dec.bytes_sent
             A["k_valid_ctrl"][c] = dec.k_valid
+            A["policy_encoding"][c] = dec.encoding
             ctrl_sent = dec.gamma
             c += 1
         # 5. robot: take policies (15) and receipts, compute u_k (19)/(20)
@@ -322,6 +324,8 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "sent_est": int(rn.counters.sent),  # estimates sent, retransmissions included
         "sent_ctrl": int(op.counters.sent),  # policies sent, retransmissions included
         "watchdog_steps": int(A["watchdog"].sum()),
+        "policy_encodings_sent": _count(A["policy_encoding"][A["gamma_ctrl"] == 1]),
+        "policies_sent": _policies_sent(A, link),
     }
     if setup.joint_limits is not None:
         from evtele.control.limits import joint_limit_violation
@@ -357,6 +361,27 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
     return s
 
 
+def _count(names: np.ndarray) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for n in names.tolist():
+        out[n] = out.get(n, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _policies_sent(A, link: Link) -> list[dict[str, Any]]:
+    """Each policy sent: its decision step, bytes, modelled bus time (acks included), encoding."""
+    model = link.transport.link_model
+    return [
+        {
+            "k": int(A["ctrl_steps"][c]),
+            "bytes": int(A["bytes_ctrl_msg"][c]),
+            "bus_time_s": float(model.cost(int(A["bytes_ctrl_msg"][c])).bus_time_s),
+            "encoding": str(A["policy_encoding"][c]),
+        }
+        for c in np.flatnonzero(A["gamma_ctrl"])
+    ]
+
+
 # ---------------------------------------------------------------- from a task
 def _diag(std) -> np.ndarray:
     return np.diag(np.square(np.asarray(std, dtype=float)))
@@ -383,6 +408,7 @@ def build_setup(
     """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
     from evtele.control.limits import position_limits, with_joint_limits
+    from evtele.policy_codec import PolicySelector
     from evtele.transport import create_transport
 
     robot = task.load_robot()
@@ -468,6 +494,7 @@ def build_setup(
         control_law=task.control_law,
         robot_model=robot,
         security_options=task.security,
+        policy_selector=PolicySelector(task.policy_encoding, task.policy_tolerance),
     )
     return EpisodeSetup(
         plant=plant,
@@ -500,6 +527,8 @@ def build_setup(
             "transport": transport,
             "control_law": task.control_law,
             "float_format": task.float_format,
+            "policy_encoding": task.policy_encoding,
+            "policy_tolerance": task.policy_tolerance,
         },
     )
 
@@ -526,6 +555,7 @@ def make_nodes(
     control_law: str = "predicted",
     robot_model=None,
     security_options: dict | None = None,
+    policy_selector=None,
 ) -> tuple[RobotNode, OperatorNode]:
     """The two nodes, with the wire image, lead time and timeouts of ``link``.
 
@@ -588,6 +618,8 @@ def make_nodes(
         segment_steps=segment_steps_for(link, nx, nu, codec.float_format),
         k_end=getattr(controller, "k_end", None),
         limits=limits,
+        policy_selector=policy_selector,
+        codec=codec,
     )
     return rn, op
 
