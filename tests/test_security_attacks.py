@@ -49,6 +49,9 @@ def _task():
         replan_period_s=0.5,
         delta_est=2.0,
         noise_windows=(NoiseWindow(0.5, 1.5, 50.0, True),),
+        # full policies: their replays are the thousands of frames these tests inject
+        # (compact ones, the task's default since issue 12, are a few hundred bytes)
+        policy_encoding="full",
     )
 
 
@@ -142,7 +145,12 @@ def _huge_policy(k0: int, seq: int) -> bytes:
 
 
 def _same_arrays(a: dict, b: dict) -> list[str]:
-    return [k for k in a if not np.array_equal(a[k], b[k], equal_nan=True)]
+    # NaN equal to NaN where the dtype has one (policy_encoding holds strings)
+    return [
+        k
+        for k in a
+        if not np.array_equal(a[k], b[k], equal_nan=np.asarray(a[k]).dtype.kind in "fc")
+    ]
 
 
 @pytest.fixture(scope="module")

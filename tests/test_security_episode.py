@@ -37,7 +37,7 @@ def test_paper_scenario_with_authentication_keeps_its_numbers(key: Path, tmp_pat
     a, b = plain.arrays, signed.arrays
     for name in a:
         if name not in BYTE_ARRAYS:
-            assert np.array_equal(a[name], b[name], equal_nan=True), name
+            assert _equal(a[name], b[name]), name
     for name in ("R_est", "P_est", "R_ctrl", "P_ctrl", "n_est", "n_ctrl", "fact1_ok"):
         assert plain.summary[name] == signed.summary[name], name
     assert signed.summary["n_est"] > 0 and signed.summary["authenticated"]
@@ -107,7 +107,13 @@ def test_watchdog_runs_until_the_first_policy_takes_effect(key: Path) -> None:
         assert np.array_equal(a["u"][k], safe_action(robot, a["x_hat"][k]))
 
 
-def test_cli_key_and_the_unauthenticated_warning(key: Path, tmp_path: Path, capsys) -> None:
+def test_cli_key_and_the_unauthenticated_warning(
+    key: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import evtele.cli
+
+    # once per process: an earlier CAN run of this test session may have said it already
+    monkeypatch.setattr(evtele.cli, "_WARNED_UNAUTHENTICATED", False)
     base = ["run", "--duration", "0.05", "--transport", "can"]
     assert main(base) == 0
     err = capsys.readouterr().err
@@ -127,3 +133,8 @@ def test_cli_key_and_the_unauthenticated_warning(key: Path, tmp_path: Path, caps
     assert main([*base, "--key", str(key)]) == 2
     err = capsys.readouterr().err
     assert "chmod 600" in err and err.count("\n") == 1
+
+
+def _equal(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit for bit, NaN equal to NaN where the dtype has one (some arrays hold strings)."""
+    return bool(np.array_equal(a, b, equal_nan=np.asarray(a).dtype.kind in "fc"))

@@ -29,7 +29,8 @@ def test_the_arms_torque_limits_leave_its_episode_bit_for_bit_unchanged() -> Non
     free = run_episode(dataclasses.replace(short, u_max=None), 3).arrays
     assert limited.keys() == free.keys()
     for k in limited:
-        assert np.array_equal(limited[k], free[k], equal_nan=True), k
+        nan_ok = np.asarray(limited[k]).dtype.kind in "fc"  # policy_encoding holds strings
+        assert np.array_equal(limited[k], free[k], equal_nan=nan_ok), k
     assert np.max(np.abs(limited["u"])) < 1e-2 * 1e4
 
 
