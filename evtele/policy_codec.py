@@ -136,7 +136,16 @@ class FullEncoding(PolicyEncoding):
     wire_id = 0x00
 
     def encode_body(self, F, r, x_ref, float_format):  # noqa: ARG002 - x_ref unused
-        raise NotImplementedError("the full encoding is written by evtele.wire.Codec itself")
+        """Every step: F_t row by row, then r_t, little-endian (PROTOCOL.md section 5).
+
+        evtele.wire.Codec writes this layout itself (with its finiteness check);
+        this is the same bytes, for code that works through the registry.
+        """
+        F = np.asarray(F, dtype=float)
+        M, nu, nx = F.shape
+        rows = np.concatenate([F.reshape(M, nu * nx), np.asarray(r, dtype=float)], axis=1)
+        dtype = "<f8" if float_format == "float64" else "<f4"
+        return rows.astype(dtype).tobytes()
 
 
 @dataclass(frozen=True, repr=False)

@@ -258,3 +258,17 @@ def test_auto_picks_the_smallest_encoding_within_the_tolerance() -> None:
     big = dict(sizes, full=450)
     picked = PolicySelector("auto", 0.025).select(None, _Codec(big), lambda name: J[name], 100.0)
     assert picked.encoding == "full"
+
+
+def test_the_full_encoding_through_the_registry_is_the_codecs_own_body() -> None:
+    import numpy as np
+
+    from evtele.policy_codec import make_encoding
+    from evtele.wire import Codec, PolicyMsg
+
+    rng = np.random.default_rng(5)
+    F, r = rng.normal(size=(7, 2, 4)), rng.normal(size=(7, 2))
+    for fmt in ("float32", "float64"):
+        body = make_encoding("full").encode_body(F, r, None, fmt)
+        data = Codec(fmt).encode(PolicyMsg(3, F, r), 1)
+        assert body == data[16:-4]
