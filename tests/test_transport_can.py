@@ -12,7 +12,9 @@ import re
 import struct
 import subprocess
 import sys
+import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -223,6 +225,58 @@ def test_sync_counts_a_lost_message(monkeypatch: pytest.MonkeyPatch) -> None:
         memory.endpoint("robot").send(_estimate(np.random.default_rng(13)))
         memory.sync()
         assert memory.stats()["rejected_by_reason"] == {"lost": 1}
+
+
+def test_sync_waits_for_receivers_that_are_behind(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sender that has put its last frame on the bus is not the end of a transfer: the
+    receiver may still hold thousands of frames (a 187 kB UR5 policy on a loaded machine)."""
+    rng = np.random.default_rng(15)
+    with create_transport("can") as link:
+        robot = link.endpoint("robot")
+        assert isinstance(robot, CanEndpoint)
+        stack = robot._rx_stack
+        process = stack._process_rx
+
+        def slow(msg: object) -> object:
+            time.sleep(0.0005)  # a receiver 0.5 ms per frame behind: seconds for this policy
+            return process(msg)
+
+        monkeypatch.setattr(stack, "_process_rx", slow)
+        pol = link.endpoint("operator").send(_policy(rng, 400))  # about 2,300 classic frames
+        link.sync(timeout_s=60)
+        assert link.rejections.by_reason() == {}
+        assert robot.receive() == [pol]
+
+
+def test_endpoints_started_under_traffic_keep_listening() -> None:
+    """Frames on the bus while an endpoint starts (a busy bus, a hostile node) must not
+    end its notifier thread: it would never hear anything again."""
+    channel = f"busy-{uuid.uuid4().hex[:8]}"
+    stop = threading.Event()
+
+    def flood() -> None:
+        bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        try:
+            while not stop.is_set():
+                for can_id in (ids.EST_ACK, ids.CTRL_ACK, 0x7FF):
+                    bus.send(
+                        can.Message(arbitration_id=can_id, data=b"\x00" * 8, is_extended_id=False)
+                    )
+                time.sleep(0.0002)
+        finally:
+            bus.shutdown()
+
+    flooder = threading.Thread(target=flood, daemon=True)
+    flooder.start()
+    try:
+        with create_transport("can", interface="virtual", channel=channel) as link:
+            assert isinstance(link, CanTransport)
+            stop.set()
+            flooder.join(timeout=5)
+            _exchange(link, np.random.default_rng(16))
+    finally:
+        stop.set()
+        flooder.join(timeout=5)
 
 
 def test_sync_gives_up_on_a_payload_that_waits_undecoded() -> None:

@@ -20,6 +20,7 @@ Identifiers, frame layout and the bus-time model are in ``interfaces/PROTOCOL.md
 from __future__ import annotations
 
 import logging
+import queue
 import shutil
 import tempfile
 import threading
@@ -45,6 +46,7 @@ __all__ = ["CanTransport", "CanEndpoint", "read_can_log", "read_can_log_entries"
 _log = logging.getLogger(__name__)
 _ISOTP_LOGGER = f"{__name__}.isotp"
 _NOTIFIER_TIMEOUT_S = 0.05  # how long a notifier thread blocks in recv (bounds close())
+_SETTLE_S = 0.05  # virtual bus: all frames processed for this long, with no new one, is idle
 _QUIET_S = 0.25  # link idle this long, with nothing half-done, means nothing more will arrive
 
 # can-isotp reports protocol violations through its error handler; these are
@@ -77,6 +79,46 @@ _RECEIPT_ADDR = {
 _ACK_ID = {"est": ids.EST_ACK, "ctrl": ids.CTRL_ACK}
 
 
+class _TrackedStack(isotp.NotifierBasedCanStack):
+    """A can-isotp stack that counts the frames it was given and those it has finished with.
+
+    Every frame on the bus goes to every stack's reader; a relay thread hands it to the
+    stack's main thread, which processes it (and may answer with flow control) before it
+    reads the next one. ``backlog()`` is the number of frames given but not yet processed,
+    so the transport can tell a link that is quiet from one whose receivers are behind (a
+    187 kB policy leaves thousands of frames queued after its sender has finished).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.frames_in = 0  # written by the notifier thread only
+        self.frames_done = 0  # written by the stack's main thread only
+        self._frames_taken = 0
+        super().__init__(*args, **kwargs)
+
+    def _on_message_received(self, msg: can.Message) -> None:
+        if self.buffered_reader is not None and not (msg.is_error_frame or msg.is_remote_frame):
+            self.frames_in += 1
+        super()._on_message_received(msg)
+
+    def _read_relay_queue(self, timeout: float | None) -> Any:
+        # the main thread calls this once it has processed (and answered) the frame before
+        self.frames_done = self._frames_taken
+        msg = super()._read_relay_queue(timeout)
+        if msg is not None:
+            self._frames_taken += 1
+        return msg
+
+    def backlog(self) -> int:
+        return self.frames_in - self.frames_done
+
+
+def _wait_for_item(q: queue.Queue[Any], timeout: float) -> None:
+    """Block until ``q`` holds an item or ``timeout`` passes, without taking the item."""
+    with q.not_empty:  # the queue's own condition, notified by every put()
+        if not q._qsize():
+            q.not_empty.wait(timeout)
+
+
 def _in_parallel(calls: list[Callable[[], object]]) -> None:
     """Run ``calls`` in threads and wait: each stop() joins threads that poll every 50 ms."""
     threads = [threading.Thread(target=call, daemon=True) for call in calls]
@@ -93,6 +135,11 @@ class CanEndpoint(Endpoint):
         super().__init__(transport, side)
         self._can = transport
         self._stop = threading.Event()
+        self.handling = False  # the receive thread holds a payload it has not finished with
+        # set before the notifier starts: a frame may arrive at once, and an exception in a
+        # listener would end the notifier thread, leaving this endpoint deaf for good
+        self._ack_rx_id = _ACK_ID[self.sends]
+        self._ack_tx_id = _ACK_ID[self.receives]
         self.bus = transport._open_bus()
         try:
             self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=_NOTIFIER_TIMEOUT_S)
@@ -105,8 +152,6 @@ class CanEndpoint(Endpoint):
             self._rcpt_tx_stack = self._make_stack(txid=rc_data, rxid=rc_fc)
             rr_data, rr_fc = _RECEIPT_ADDR[self.sends]
             self._rcpt_rx_stack = self._make_stack(txid=rr_fc, rxid=rr_data)
-            self._ack_rx_id = _ACK_ID[self.sends]
-            self._ack_tx_id = _ACK_ID[self.receives]
             for stack in self._stacks:
                 stack.start()
             self._rx_thread = threading.Thread(
@@ -117,9 +162,9 @@ class CanEndpoint(Endpoint):
             self._close()
             raise
 
-    def _make_stack(self, *, txid: int, rxid: int) -> isotp.NotifierBasedCanStack:
+    def _make_stack(self, *, txid: int, rxid: int) -> _TrackedStack:
         address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
-        return isotp.NotifierBasedCanStack(
+        return _TrackedStack(
             self.bus,
             self.notifier,
             address=address,
@@ -128,7 +173,7 @@ class CanEndpoint(Endpoint):
         )
 
     @property
-    def _stacks(self) -> list[isotp.NotifierBasedCanStack]:
+    def _stacks(self) -> list[_TrackedStack]:
         names = ("_tx_stack", "_rx_stack", "_rcpt_tx_stack", "_rcpt_rx_stack")
         return [s for s in (getattr(self, n, None) for n in names) if s is not None]
 
@@ -164,25 +209,34 @@ class CanEndpoint(Endpoint):
     # ---------------------------------------------------------- receiving
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
-            got = False
             for stack, timeout in ((self._rcpt_rx_stack, 0.0), (self._rx_stack, 0.005)):
-                payload = stack.recv(block=timeout > 0, timeout=timeout or None)
-                if payload is None:
-                    continue
-                got = True
+                if timeout > 0:
+                    _wait_for_item(stack.rx_queue, timeout)  # outside the flag: idle while waiting
+                # raised before the payload leaves the stack, so ``available() or handling``
+                # (read in that order) never misses a payload on its way to the inbox
+                self.handling = True
                 try:
+                    payload = stack.recv(block=False)
+                    if payload is None:
+                        continue
                     self._on_payload(bytes(payload))
                 except Exception:  # a bug must not kill the receive thread
                     _log.exception("%s: unexpected error while decoding a payload", self.side)
                     self._transport.rejections.add("internal_error")
-            if not got:
-                continue
+                finally:
+                    self.handling = False
+
+    def unfinished(self) -> bool:
+        """Frames or payloads this endpoint has been given and not finished with."""
+        waiting = any(s.available() for s in (self._rx_stack, self._rcpt_rx_stack))
+        return waiting or self.handling or any(s.backlog() for s in self._stacks)
 
     def _on_frame(self, msg: can.Message) -> None:
-        # Runs on the notifier thread; the ISO-TP stacks have their own listeners.
-        if msg.arbitration_id != self._ack_rx_id or msg.is_extended_id:
-            return
+        # Runs on the notifier thread; the ISO-TP stacks have their own listeners. Nothing may
+        # escape: an exception here would end the notifier thread.
         try:
+            if msg.arbitration_id != self._ack_rx_id or msg.is_extended_id:
+                return
             self._on_ack_bytes(bytes(msg.data))
         except Exception:
             _log.exception("%s: unexpected error while decoding an ack", self.side)
@@ -355,6 +409,7 @@ class CanTransport(Transport):
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._monitor: _BusMonitor | None = None
         self._idle_since: float | None = None
+        self._idle_progress = -1
         try:
             self._monitor = _BusMonitor(self, self.log_path)
             for side in ("robot", "operator"):
@@ -419,25 +474,31 @@ class CanTransport(Transport):
             time.sleep(0.01)
 
     def _link_idle(self) -> bool:
-        # Called repeatedly by sync(): idle once no endpoint is sending or holds an undecoded
-        # payload, and every frame on the bus has been read. A half-received transfer whose
-        # sender has stopped will not complete (a hostile first frame, a killed transfer), so
-        # it does not count; on the virtual bus the receive queues tell that all was read, on
-        # SocketCAN a quiet bus does.
+        # Called repeatedly by sync(). Idle once no endpoint is sending, every frame on the
+        # bus has been read (on the virtual bus: the receive queues are empty) and processed
+        # by every ISO-TP stack, no completed payload waits or is being decoded, and that has
+        # held for a short while with no new frame. A half-received transfer whose sender has
+        # stopped will not complete (a hostile first frame, a killed transfer), so it does
+        # not count. The short while covers the few instructions in which a thread holds a
+        # frame that no counter shows yet (a stack between its last state change and its bus
+        # write, a notifier between its read and its listeners). On SocketCAN, whose queues
+        # are not visible, a quiet bus stands in for empty queues.
         assert self._monitor is not None
         now = time.monotonic()
         eps = [ep for ep in self._endpoints.values() if isinstance(ep, CanEndpoint)]
         sending = any(ep._tx_stack.transmitting() or ep._rcpt_tx_stack.transmitting() for ep in eps)
-        waiting = any(ep._rx_stack.available() or ep._rcpt_rx_stack.available() for ep in eps)
+        unfinished = any(ep.unfinished() for ep in eps)
         queues = [getattr(ep.bus, "queue", None) for ep in eps]
         if all(q is not None for q in queues):
             unread = any(q.qsize() for q in queues)  # type: ignore[union-attr]
-            quiet_needed = 2 * _NOTIFIER_TIMEOUT_S
+            quiet_needed = _SETTLE_S
         else:
             unread = now - self._monitor.last_frame < _QUIET_S
             quiet_needed = _QUIET_S
-        if sending or waiting or unread:
+        progress = sum(s.frames_in for ep in eps for s in ep._stacks)
+        if sending or unfinished or unread or progress != self._idle_progress:
             self._idle_since = None
+            self._idle_progress = progress
             return False
         if self._idle_since is None:
             self._idle_since = now
