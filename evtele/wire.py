@@ -83,8 +83,8 @@ _SEGMENT_HEADER_SIZE = _POLICY_HEADER_SIZE + 4
 _HEADER = struct.Struct("<BBHBBBBI")
 _U32 = struct.Struct("<I")
 _ACK_HEAD = struct.Struct("<BBH")
-# version u8, type u8, seq u16, status u8, reserved u8 x3, step u32, at u32, ref u32
-_RECEIPT = struct.Struct("<BBHB3xIII")
+# version u8, type u8, seq u16, status u8, reserved u8, cover u16, step u32, at u32, ref u32
+_RECEIPT = struct.Struct("<BBHBxHIII")
 RECEIPT_SIZE = _RECEIPT.size + CRC_SIZE  # 24
 
 #: Every reason the codec gives for refusing bytes (``WireFormatError.reason``).
@@ -321,6 +321,10 @@ class ReceiptMsg:
     operator's predictor at step ``at``, which lets the robot detect that the
     two predictors disagree; for a policy, the policy's origin (the decision
     step it was computed at), which with ``step`` names the segment.
+
+    ``cover`` (policies only) makes the receipt cumulative: every segment of
+    the same origin with ``step - cover <= k0 < step`` also took effect at its
+    own k0, so one receipt that arrives makes up for earlier ones lost.
     """
 
     acked: MsgType
@@ -328,6 +332,7 @@ class ReceiptMsg:
     at: int
     status: ReceiptStatus = ReceiptStatus.ADOPTED
     ref: int = 0
+    cover: int = 0
 
     def __post_init__(self) -> None:
         if self.acked not in (MsgType.ESTIMATE, MsgType.POLICY):
@@ -344,6 +349,15 @@ class ReceiptMsg:
         _check_uint(self.step, "step", MAX_U32)
         _check_uint(self.at, "at", MAX_U32)
         _check_uint(self.ref, "ref", MAX_U32)
+        _check_uint(self.cover, "cover", 0xFFFF)
+        if self.cover and (self.acked != MsgType.POLICY or self.status != ReceiptStatus.ADOPTED):
+            raise WireFormatError(
+                "only a receipt of an adopted policy segment covers earlier ones", reason="reserved"
+            )
+        if self.cover > self.step:
+            raise WireFormatError(
+                f"cover {self.cover} reaches before step 0 (step {self.step})", reason="dims"
+            )
 
     @property
     def msg_type(self) -> MsgType:
@@ -422,9 +436,8 @@ class Codec:
             )
         if isinstance(msg, ReceiptMsg):
             seq = _check_uint(seq, "seq", 0xFFFF)
-            head = _RECEIPT.pack(
-                PROTOCOL_VERSION, msg.msg_type, seq, msg.status, msg.step, msg.at, msg.ref
-            )
+            fields = (msg.status, msg.cover, msg.step, msg.at, msg.ref)
+            head = _RECEIPT.pack(PROTOCOL_VERSION, msg.msg_type, seq, *fields)
             return head + _U32.pack(crc32(head))
         seq = _check_uint(seq, "seq", 0xFFFF)
         flags = _FLAG_FLOAT64 if self.float_format == "float64" else 0
@@ -563,13 +576,13 @@ class Codec:
             if n != RECEIPT_SIZE:
                 reason = "oversized" if n > RECEIPT_SIZE else "truncated"
                 raise WireFormatError(f"a receipt is {RECEIPT_SIZE} bytes, got {n}", reason=reason)
-            if any(data[5:8]):
-                raise WireFormatError("reserved receipt bytes are not zero", reason="reserved")
-            _, _, seq, status, step, at, ref = _RECEIPT.unpack_from(data)
+            if data[5]:
+                raise WireFormatError("reserved receipt byte 5 is not zero", reason="reserved")
+            _, _, seq, status, cover, step, at, ref = _RECEIPT.unpack_from(data)
             acked = MsgType.ESTIMATE if msg_type == MsgType.RECEIPT_ESTIMATE else MsgType.POLICY
             if status not in ReceiptStatus._value2member_map_:
                 raise WireFormatError(f"unknown receipt status {status}", reason="type")
-            receipt = ReceiptMsg(acked, step, at, ReceiptStatus(status), ref)
+            receipt = ReceiptMsg(acked, step, at, ReceiptStatus(status), ref, cover)
             return Packet(receipt, msg_type, seq, None, n)
         return self._unpack_numeric(data, msg_type)
 

@@ -23,7 +23,7 @@ from evtele.sim.task import load_task
 from evtele.transport import create_transport
 from evtele.transport.base import SeqWindow
 from evtele.transport.link import LinkSettings, TimedLink
-from evtele.wire import EstimateMsg, PolicyMsg, ReceiptMsg
+from evtele.wire import EstimateMsg, MsgType, PolicyMsg, ReceiptMsg
 
 DATA = Path(__file__).parent / "data"
 
@@ -242,6 +242,63 @@ def test_a_desync_is_found_by_the_robot_through_the_digest_and_resolved():
     assert setup.robot.counters.desyncs_detected >= 1  # found by the robot itself
     assert s["desync_unresolved"] == 0 and s["desync_events"] >= 1
     assert s["predictors_agree"] and s["fact1_settled_ok"]
+
+
+class _DropPolicyReceiptsLink(TimedLink):
+    """Timed and lossless, except that the robot's receipts of every other on-time policy
+    segment (not near the end of the episode) never reach the operator."""
+
+    def __init__(self, transport, ts_s, k_last: int) -> None:
+        super().__init__(transport, ts_s, LinkSettings("timed", latency_s=0.02, segment_steps=10))
+        self.k_last = k_last
+        self.dropped: set[tuple[int, int]] = set()
+        self.sent: dict[tuple[int, int], int] = {}
+        self._seen: set[tuple[int, int]] = set()
+
+    def submit(self, side, msgs, t_s):
+        keep = []
+        for m in msgs:
+            if isinstance(m, PolicyMsg):
+                key = (m.origin_step, m.k0)
+                self.sent[key] = self.sent.get(key, 0) + 1
+            if isinstance(m, ReceiptMsg) and m.acked == MsgType.POLICY and m.status == 0:
+                key = (m.ref, m.step)
+                if m.step < self.k_last and key not in self._seen:
+                    self._seen.add(key)  # the first copy of every other receipt is lost
+                    if len(self._seen) % 2:
+                        self.dropped.add(key)
+                        continue
+            keep.append(m)
+        super().submit(side, keep, t_s)
+
+
+def test_a_later_receipt_covers_the_lost_receipts_of_earlier_segments():
+    task = _paper(duration_s=3.0, delta_est=0.5, delta_ctrl=0.0, replan_period_s=0.5)
+    setup = build_setup(task, 4, link=LinkSettings("timed", latency_s=0.02, segment_steps=10))
+    K = int(round(task.duration_s / task.ts_s))
+    link = _DropPolicyReceiptsLink(setup.transport, task.ts_s, K - 60)
+    setup.link = link
+    res = run_closed_loop(setup)
+    assert len(link.dropped) >= 10
+    op = setup.operator
+    # every segment whose receipt was lost was confirmed by a later one: none went twice
+    assert op.counters.receipts_covered >= len(link.dropped)
+    assert all(link.sent[key] == 1 for key in link.dropped)
+    assert op.counters.retransmissions == 0
+    assert res.summary["predictors_agree"]
+
+
+def test_a_segment_held_past_its_end_keeps_its_last_row_for_the_gap_then_the_watchdog():
+    from evtele.control.policies import AffinePolicy
+    from evtele.control.safe import Watchdog
+
+    pol = AffinePolicy(100, np.zeros((10, 1, 2)), np.zeros((10, 1)), None, None)
+    dog = Watchdog(0.01, None, gap_steps=5)
+    assert dog.check(99, pol) == "policy_not_started"
+    assert dog.check(109, pol) is None
+    assert dog.check(114, pol) is None  # held past its end: the next segment may be coming
+    assert dog.check(115, pol) == "policy_ended"
+    assert Watchdog(0.01).check(110, pol) == "policy_ended"  # no gap: ended at once
 
 
 def test_kf_lqr_double_integrator_runs_unchanged_on_the_timed_link():

@@ -272,3 +272,29 @@ def test_rule_non_finite(fmt: str, value: float) -> None:
     dtype = "<f4" if fmt == "float32" else "<f8"
     good[12 : 12 + np.dtype(dtype).itemsize] = np.array([value], dtype).tobytes()
     assert _reason(_reseal(bytes(good))) == "non_finite"
+
+
+def test_a_cumulative_receipt_round_trips_and_bad_covers_are_refused() -> None:
+    from evtele.wire import ReceiptMsg, ReceiptStatus
+
+    codec = Codec()
+    msg = ReceiptMsg(MsgType.POLICY, 260, 260, ReceiptStatus.ADOPTED, 200, cover=40)
+    data = codec.encode(msg, 9)
+    assert data[6:8] == struct.pack("<H", 40) and data[5] == 0
+    assert codec.decode(data) == msg
+    with pytest.raises(WireFormatError, match="only a receipt of an adopted policy"):
+        ReceiptMsg(MsgType.ESTIMATE, 260, 260, ReceiptStatus.ADOPTED, 7, cover=1)
+    with pytest.raises(WireFormatError, match="only a receipt of an adopted policy"):
+        ReceiptMsg(MsgType.POLICY, 260, 265, ReceiptStatus.LATE, 200, cover=10)
+    with pytest.raises(WireFormatError, match="reaches before step 0"):
+        ReceiptMsg(MsgType.POLICY, 30, 30, ReceiptStatus.ADOPTED, 0, cover=40)
+    for bad, reason in ((data[:5] + b"\x01" + data[6:], "reserved"),):
+        bad = bad[:-4] + struct.pack("<I", crc32(bad[:-4]))
+        with pytest.raises(WireFormatError) as err:
+            codec.decode(bad)
+        assert err.value.reason == reason
+    est = bytearray(codec.encode(ReceiptMsg(MsgType.ESTIMATE, 5, 6, ReceiptStatus.ADOPTED, 3), 1))
+    est[6] = 1  # a cover on an estimate receipt
+    est[-4:] = struct.pack("<I", crc32(bytes(est[:-4])))
+    with pytest.raises(WireFormatError):
+        codec.decode(bytes(est))

@@ -58,7 +58,8 @@ def _expected(entry: dict[str, Any]) -> EstimateMsg | PolicyMsg | AckMsg | Recei
         return PolicyMsg(f["k0"], f["F"], f["r"], f.get("origin"))
     if entry["msg_type"].startswith("RECEIPT"):
         status = ReceiptStatus[f["status"]]
-        return ReceiptMsg(MsgType[f["acked_type"]], f["step"], f["at"], status, f["ref"])
+        acked = MsgType[f["acked_type"]]
+        return ReceiptMsg(acked, f["step"], f["at"], status, f["ref"], f.get("cover", 0))
     return AckMsg(MsgType[f["acked_type"]], f["acked_seq"])
 
 

@@ -118,6 +118,12 @@ def _vectors() -> list[tuple[str, Message, int, str]]:
             "float32",
         ),
         (
+            "receipt_policy_cover40_seq9",
+            ReceiptMsg(MsgType.POLICY, 260, 260, ReceiptStatus.ADOPTED, 200, cover=40),
+            9,
+            "float32",
+        ),
+        (
             "receipt_policy_late_seq65534",
             ReceiptMsg(MsgType.POLICY, 300, 305, ReceiptStatus.LATE, 0),
             65534,
@@ -175,6 +181,7 @@ def _fields(msg: Message) -> dict[str, object]:
             "at": msg.at,
             "status": msg.status.name,
             "ref": msg.ref,
+            "cover": msg.cover,
         }
     return {"acked_type": msg.acked.name, "acked_seq": msg.seq}
 

@@ -72,15 +72,21 @@ class Watchdog:
     """When the robot falls back to :func:`safe_action`, and how often it did.
 
     ``ts_s``: the sampling time; ``silence_s``: the longest time without a
-    valid message before it engages (``None``: no silence rule). Call
+    valid message before it engages (``None``: no silence rule);
+    ``gap_steps``: how long a policy segment is held past its last step (its
+    last row, as the predictors assume) before the policy counts as ended --
+    on a lossy link the next segment may be on its way again. Call
     :meth:`heard` at each step a valid message arrived and :meth:`check` once
     per step; ``engaged_steps`` counts the steps it was engaged.
     """
 
-    def __init__(self, ts_s: float, silence_s: float | None = None) -> None:
+    def __init__(self, ts_s: float, silence_s: float | None = None, gap_steps: int = 0) -> None:
         if silence_s is not None and (not (silence_s > 0) or not np.isfinite(silence_s)):
             raise ConfigError(f"watchdog_silence_s={silence_s}: must be a finite number > 0")
+        if gap_steps < 0:
+            raise ConfigError(f"gap_steps={gap_steps}: must be >= 0")
         self.silence_steps = None if silence_s is None else max(1, round(silence_s / ts_s))
+        self.gap_steps = int(gap_steps)
         self.last_heard = 0  # the episode's start counts as heard
         self.engaged_steps = 0
         self.reasons: dict[str, int] = {}
@@ -98,7 +104,10 @@ class Watchdog:
         if policy is None:
             reason = "no_policy"
         elif not policy_covers(policy, k):
-            reason = "policy_not_started" if k < policy.k0 else "policy_ended"
+            if k < policy.k0:
+                reason = "policy_not_started"
+            elif k >= int(policy.k0) + int(policy.horizon) + self.gap_steps:
+                reason = "policy_ended"
         elif self.silence_steps is not None and k - self.last_heard > self.silence_steps:
             reason = "silence"
         if reason is not None:

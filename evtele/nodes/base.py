@@ -22,6 +22,7 @@ class NodeCounters:
     received: int = 0  # estimates adopted (operator) or policies accepted (robot)
     retransmissions: int = 0  # sends while an earlier one was still unconfirmed
     receipts: int = 0  # receipts that confirmed something this node sent
+    receipts_covered: int = 0  # operator: segments confirmed by a later receipt's cover
     late_policies: int = 0  # robot: policies that arrived after their first step
     desyncs_detected: int = 0  # times this node found the two predictors disagreeing
     rejected: Counter = field(default_factory=Counter)

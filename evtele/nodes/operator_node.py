@@ -25,7 +25,8 @@ after. On sending, the operator adopts the policy as it will be decoded, so
 J of the executed policy is computed from exactly what the robot runs.
 
 A segment without a receipt ``receipt_timeout`` steps after it should have
-arrived is sent again; a receipt that says it took effect late makes the
+arrived is sent again (a receipt also confirms the adjoining on-time segments
+before it: its ``cover``); a receipt that says it took effect late makes the
 operator correct its timeline and rebuild the predictor: a desync, found by
 the node itself, counted with its length.
 """
@@ -216,9 +217,21 @@ class OperatorNode:
         self.p_check = repropagate(self.predictor, b, k, self.timeline, visit=self._remember)
 
     def _on_policy_receipt(self, k: int, msg: ReceiptMsg) -> None:
-        sent = self._pending.pop((int(msg.ref), int(msg.step)), None)
+        origin, k0 = int(msg.ref), int(msg.step)
+        covered = 0
+        if msg.cover:  # earlier segments of this policy that took effect at their k0
+            for key in [
+                key for key in self._pending if key[0] == origin and k0 - msg.cover <= key[1] < k0
+            ]:
+                del self._pending[key]
+                covered += 1
+            self.counters.receipts_covered += covered
+        sent = self._pending.pop((origin, k0), None)
+        if covered:
+            self._pending_min = None
         if sent is None:
-            self.counters.reject("unexpected_receipt")
+            if not covered:
+                self.counters.reject("unexpected_receipt")
             return
         self._pending_min = None
         self.counters.receipts += 1
@@ -425,7 +438,11 @@ class OperatorNode:
         due.sort(key=lambda p: p.k0)
         for sent in due[: self.max_resends_per_step]:
             sent.resends += 1
-            sent.resend_at = k + self.receipt_timeout * min(8, 1 + sent.resends)
+            # a segment in force (or about to be) goes again every timeout; one further
+            # ahead backs off, so a dead link is not flooded with the rest of a policy
+            urgent = sent.k0 <= k + self.receipt_timeout
+            backoff = 1 if urgent else min(8, 1 + sent.resends)
+            sent.resend_at = k + self.receipt_timeout * backoff
             self.counters.retransmissions += 1
             out.append(sent.msg)
 

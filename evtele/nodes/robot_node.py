@@ -32,8 +32,10 @@ Protocol v2 (``interfaces/PROTOCOL.md``), for a link with delay and loss:
   later (``LATE``); which segment is in force when is the rule of
   :class:`~evtele.nodes.timeline.PolicyTimeline`. Every segment is answered
   with a receipt that says when it took effect, so the operator can correct
-  its record. Before the first policy takes effect the robot applies zero
-  torque, and the predictors know it.
+  its record; the receipt of a segment that took effect on time also covers
+  the adjoining on-time segments of its policy before it, so one lost
+  receipt costs nothing once the next arrives. Before the first policy
+  takes effect the robot applies zero torque, and the predictors know it.
 - A receipt carries a digest of the operator's predictor at the step it
   adopted the estimate; when the robot's own rebuild disagrees, the robot has
   detected a desync: it repeats its last policy receipt and sends an
@@ -268,9 +270,24 @@ class RobotNode:
             status, k_sw = ReceiptStatus.LATE, k
             self.counters.late_policies += 1
         self.timeline.add(origin, k0, k_sw, pol)
-        receipt = ReceiptMsg(MsgType.POLICY, k0, k_sw, status, origin)
+        cover = self._cover(origin, k0) if status == ReceiptStatus.ADOPTED else 0
+        receipt = ReceiptMsg(MsgType.POLICY, k0, k_sw, status, origin, cover)
         self._receipts[(origin, k0)] = receipt
         out.append(receipt)
+
+    def _cover(self, origin: int, k0: int) -> int:
+        """Steps before ``k0`` over which this origin's segments adjoin and took effect on time.
+
+        The receipt of segment ``k0`` then confirms those too (PROTOCOL.md section 6a), so
+        a lost receipt is made up for by the next one.
+        """
+        ends = {s.k0 + s.policy.horizon: s for s in self.timeline.segments_of(origin)}
+        start = k0
+        while (prev := ends.get(start)) is not None and prev.k_sw == prev.k0 < start:
+            if k0 - prev.k0 > 0xFFFF:
+                break
+            start = prev.k0
+        return k0 - start
 
     def _on_estimate_receipt(self, k: int, msg: ReceiptMsg, out: list[Message]) -> None:
         base = self._unconfirmed.get(int(msg.step))

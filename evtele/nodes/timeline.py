@@ -113,6 +113,11 @@ class PolicyTimeline:
     def newest_origin(self) -> int | None:
         return self._order[0] if self._order else None
 
+    def segments_of(self, origin: int) -> tuple[Segment, ...]:
+        """The segments of the policy computed at ``origin``, by switch step."""
+        o = self._origins.get(origin)
+        return () if o is None else tuple(o.segs)
+
     def find(self, origin: int, k0: int) -> Segment | None:
         o = self._origins.get(origin)
         if o is None:

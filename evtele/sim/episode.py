@@ -573,7 +573,7 @@ def make_nodes(
         limits = Plausibility.from_robot(
             robot_model, max_gain=so.get("max_gain"), max_offset=so.get("max_offset")
         )
-        watchdog = Watchdog(robot_model.ts_s, so.get("watchdog_silence_s"))
+        watchdog = Watchdog(robot_model.ts_s, so.get("watchdog_silence_s"))  # gap: below
         tau = so.get("damping_time_s")
 
         def safe(x):
@@ -590,6 +590,12 @@ def make_nodes(
     if settings is not None:
         rtt_s = 2.0 * (settings.latency_s + settings.jitter_s) + link.lead_s("robot", 80, 0.0)
     nx, nu = int(belief0.n), int(np.asarray(u_min).shape[0])
+    receipt_timeout = max(1, math.ceil((rtt_s + 0.05) / ts) + 5)
+    segment_steps = segment_steps_for(link, nx, nu, codec.float_format)
+    if watchdog is not None and segment_steps:
+        # a lost segment is sent again within receipt_timeout steps: hold the last row
+        # meanwhile (PROTOCOL.md section 17)
+        watchdog.gap_steps = 2 * receipt_timeout
     rn = RobotNode(
         estimator,
         predictor_robot,
@@ -614,8 +620,8 @@ def make_nodes(
         wire_image=wire_image,
         encoded_size=link.transport.wire_size,
         lead_steps=lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
-        receipt_timeout=max(1, math.ceil((rtt_s + 0.05) / ts) + 5),
-        segment_steps=segment_steps_for(link, nx, nu, codec.float_format),
+        receipt_timeout=receipt_timeout,
+        segment_steps=segment_steps,
         k_end=getattr(controller, "k_end", None),
         limits=limits,
         policy_selector=policy_selector,
