@@ -103,6 +103,24 @@ def test_a_lost_first_frame_blocks_the_sender_for_n_bs(monkeypatch) -> None:
     assert link.stats(1.0)["messages_lost"] == 1 and link.frames_lost == 1
 
 
+def test_a_segment_sent_again_while_its_copy_waits_is_not_queued_twice() -> None:
+    link = _timed()
+    big, seg = _policy(0, 200, origin=0), _policy(300, 5, origin=0)
+    link.submit("operator", [big, seg], 0.0)  # seg waits behind 0.3 s of bus time
+    link.submit("operator", [seg], 0.05)  # its resend finds it still queued
+    assert link.coalesced == 1 and len(link.log.kind) == 2
+    link.collect("robot", 1.0)
+    link.submit("operator", [seg], 1.0)  # sent by now: a resend goes on the bus again
+    link.collect("robot", 2.0)
+    assert link.coalesced == 1 and link.log.kind.count("policy") == 3
+    assert not np.isnan(link.log.delivered_s[-1])
+    est = _est()
+    link.submit("robot", [est, est], 2.0)  # estimates are never merged
+    assert link.coalesced == 1 and link.log.kind.count("estimate") == 2
+    link.collect("operator", 3.0)
+    assert link.stats(3.0)["messages_coalesced"] == 1 and link.stats(3.0)["messages_lost"] == 0
+
+
 def test_frame_loss_rate_and_burst_length_are_what_was_asked() -> None:
     for burst in (1.0, 20.0):
         link = _timed(loss=0.05, burst_length=burst, seed=3)

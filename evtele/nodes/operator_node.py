@@ -431,16 +431,25 @@ class OperatorNode:
         return TimelinePolicy(timeline, k, k_end, like.u_min, like.u_max)
 
     def _resend_due(self, k: int, out: list[Message]) -> None:
-        """Send again, earliest first and a few per step, what has no receipt in time."""
+        """Send again what has no receipt in time: the steps the robot needs next first, a
+        few per step; a segment whose steps are all past only settles the record, so at
+        most one of those goes per step, after the others, and they back off."""
         due = [p for p in self._pending.values() if k >= p.resend_at]
         if not due:
             return
-        due.sort(key=lambda p: p.k0)
-        for sent in due[: self.max_resends_per_step]:
+
+        def past(p: _SentSegment) -> bool:
+            return p.msg.horizon > 1 and p.k0 + p.msg.horizon <= k
+
+        live = sorted((p for p in due if not past(p)), key=lambda p: p.k0)
+        chosen = live[: self.max_resends_per_step]
+        if len(chosen) < self.max_resends_per_step:
+            chosen += sorted((p for p in due if past(p)), key=lambda p: p.k0)[:1]
+        for sent in chosen:
             sent.resends += 1
             # a segment in force (or about to be) goes again every timeout; one further
-            # ahead backs off, so a dead link is not flooded with the rest of a policy
-            urgent = sent.k0 <= k + self.receipt_timeout
+            # ahead, or in the past, backs off, so a dead link is not flooded
+            urgent = sent.k0 <= k + self.receipt_timeout and not past(sent)
             backoff = 1 if urgent else min(8, 1 + sent.resends)
             sent.resend_at = k + self.receipt_timeout * backoff
             self.counters.retransmissions += 1

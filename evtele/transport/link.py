@@ -303,6 +303,7 @@ class TimedLink(Link):
         self._n = 0
         self.frames_sent = 0
         self.frames_lost = 0
+        self.coalesced = 0  # messages sent again while their copy still waited in the queue
         self._bad = False  # Gilbert-Elliott state
         p, L = settings.loss, settings.burst_length
         self._p_bg = 1.0 / L  # probability to leave the bad state after a frame
@@ -310,6 +311,25 @@ class TimedLink(Link):
         self._frame_time: dict[int, float] = {}
         self._message_time: dict[int, float] = {}
         self._acks_due: list[tuple[float, int]] = []  # (ready time, can id)
+
+    def submit(self, side: Side, msgs: tuple[Message, ...] | list[Message], t_s: float) -> None:
+        # A message sent again while its earlier copy still waits in the sender's queue is
+        # not queued twice (a sender keeps one copy of each segment or receipt it owes): on
+        # a lossy bus, resends would otherwise pile up behind N_Bs timeouts and starve the
+        # segments the robot needs next.
+        fresh = []
+        for msg in msgs:
+            kind = _kind(msg)
+            ch = self._channels.get((side, kind))
+            if (
+                ch is not None
+                and kind != "estimate"
+                and any(tr.msg is msg and tr.i == 0 for tr in ch.queue)
+            ):
+                self.coalesced += 1
+                continue
+            fresh.append(msg)
+        super().submit(side, fresh, t_s)
 
     # ------------------------------------------------------------ frames
     def frames_of(self, side: Side, kind: str, nbytes: int) -> list[tuple[int, int, str]]:
@@ -484,6 +504,7 @@ class TimedLink(Link):
     def stats(self, duration_s: float) -> dict[str, Any]:
         out = super().stats(duration_s)
         out["frames_link"] = self.frames_sent
+        out["messages_coalesced"] = self.coalesced
         return out
 
 
