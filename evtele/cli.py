@@ -584,6 +584,51 @@ def cmd_reproduce(args) -> int:
         return reproduce_main(args)
 
 
+def cmd_robustness(args) -> int:
+    from evtele.experiments.folder_lock import claim_folder
+    from evtele.experiments.robustness import markdown_table, run_robustness
+    from evtele.experiments.sweep import parse_values
+
+    _check_sweep_numbers(args)
+    _check_out(args.out)
+    losses = parse_values(args.losses, "--losses")
+    lats = parse_values(args.latencies, "--latencies")
+    for v in losses:
+        if not 0.0 <= v < 1.0:
+            raise ConfigError(f"--losses: {v} is not a probability in [0, 1)")
+    for v in lats:
+        if not (v >= 0.0 and math.isfinite(v)):
+            raise ConfigError(f"--latencies: {v} is not a time >= 0 s")
+    from evtele.experiments.reproduce import paper_task
+
+    task = paper_task().with_overrides(policy_encoding=getattr(args, "policy_encoding", None))
+    with claim_folder(args.out):
+        res, rows, csv_path, png = run_robustness(
+            task=task,
+            out_dir=args.out,
+            runs=args.runs,
+            losses=losses,
+            latencies_s=lats,
+            duration_s=args.duration,
+            classic=args.classic,
+            jobs=args.jobs,
+            seed0=args.seed0,
+            progress=not args.no_progress,
+            scheduler=args.scheduler,
+        )
+    st = res.stats
+    print(
+        f"robustness: {st.total} episodes ({st.skipped} skipped, {st.ran} run, "
+        f"{len(st.failed)} failed) in {st.wall_s:.1f} s"
+    )
+    print(markdown_table(rows), end="")
+    print(f"  {csv_path}, {png}")
+    for key, err in st.failed:
+        print(f"evtele: episode {key.stem} failed: {err.splitlines()[0]}", file=sys.stderr)
+    held = all(r["fact1_settled_ok"] and r["predictors_agree"] for r in rows)
+    return 0 if held and not st.failed else 1
+
+
 # ------------------------------------------------------------------ parser
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -745,6 +790,23 @@ def build_parser() -> argparse.ArgumentParser:
     _say_none_defaults(p)
     _add_scheduler_option(p)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "robustness",
+        help="the paper scenario over a lossy, delayed CAN bus: loss x latency grid",
+        **fmt,
+    )
+    p.add_argument("--out", default="out/robustness", help="output folder (resumable)")
+    p.add_argument(
+        "--losses", default="0,0.01,0.05,0.1,0.2", help="frame loss probabilities, comma-separated"
+    )
+    p.add_argument("--latencies", default="0,0.01,0.05,0.1", help="latencies in s, comma-separated")
+    p.add_argument(
+        "--classic", action="store_true", help="classic CAN 500 kbit/s (default: CAN FD 500k/2M)"
+    )
+    _add_sweep_common(p)
+    _add_scheduler_option(p)
+    p.set_defaults(func=cmd_robustness, runs=20)
 
     p = sub.add_parser("keygen", help="write a new key file (mode 0600) for authenticated runs")
     p.add_argument("file", help="where to write it; an existing file is never overwritten")
