@@ -746,6 +746,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scheduler_option(p)
     p.set_defaults(func=cmd_reproduce)
 
+    from evtele.live.commands import add_live_commands
+
+    add_live_commands(sub, fmt, _add_run_options, _task_from_args)  # issue 16
+
     p = sub.add_parser("keygen", help="write a new key file (mode 0600) for authenticated runs")
     p.add_argument("file", help="where to write it; an existing file is never overwritten")
     p.set_defaults(func=cmd_keygen)
