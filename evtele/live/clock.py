@@ -16,12 +16,46 @@ of the lateness.
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["StepClock", "DeadlineLog", "start_time_monotonic"]
+__all__ = [
+    "StepClock",
+    "DeadlineLog",
+    "start_time_monotonic",
+    "realtime_priority",
+    "normal_priority",
+]
+
+
+def realtime_priority(priority: int, who: str) -> bool:
+    """Run the calling thread (and the threads it starts later) under SCHED_FIFO at
+    ``priority`` (1..99; 0: leave it alone). Needs CAP_SYS_NICE; without it, say so once
+    on stderr and go on at the normal priority."""
+    if not priority:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError) as err:
+        print(
+            f"evtele: {who}: no real-time priority ({err}); running at the normal one",
+            file=sys.stderr,
+        )
+        return False
+    return True
+
+
+def normal_priority() -> None:
+    """Put the calling thread back under the normal scheduler (SCHED_OTHER)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
 
 
 def start_time_monotonic(start_at_unix_s: float) -> float:

@@ -14,7 +14,11 @@ from typing import Any
 
 from evtele.errors import ConfigError
 
-__all__ = ["add_live_commands"]
+__all__ = ["add_live_commands", "DEFAULT_RT_PRIORITY"]
+
+#: SCHED_FIFO priority of the nodes' loops unless told otherwise (as low as a real-time
+#: priority goes in practice: above every normal process, below the kernel's threads)
+DEFAULT_RT_PRIORITY = 10
 
 # flags of _add_run_options that pick and change the task: forwarded to both nodes
 _TASK_FLAGS = {
@@ -94,6 +98,25 @@ def _add_start_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait-start", action="store_true", help="read the start time from stdin (evtele live)"
     )
+    _add_rt(p)
+
+
+def _add_rt(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        choices=range(0, 100),
+        metavar="N",
+        help="run the node's loop under SCHED_FIFO at priority N, 1..99; 0: the normal "
+        "scheduler. Needs CAP_SYS_NICE; replanning stays at the normal priority "
+        f"(default: {DEFAULT_RT_PRIORITY} where allowed, else the normal scheduler)",
+    )
+
+
+def _rt(args) -> int:
+    """The priority to ask for: negative means the default, where the system allows it."""
+    return -DEFAULT_RT_PRIORITY if args.rt_priority is None else int(args.rt_priority)
 
 
 def _task(args, task_from_args: Callable):
@@ -127,6 +150,7 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
             wait_stdin=args.wait_start,
             watchdog_silence_s=args.watchdog_silence,
             latency_s=args.latency,
+            rt_priority=_rt(args),
         )
 
     def cmd_operator(args) -> int:
@@ -145,6 +169,7 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
             wait_stdin=args.wait_start,
             latency_s=args.latency,
             replan_budget_s=args.replan_budget,
+            rt_priority=_rt(args),
         )
 
     def cmd_live(args) -> int:
@@ -153,10 +178,10 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
 
         task = _task(args, task_from_args)
         out = _out(args.out)
-        robot_args = []
+        robot_args: list[str] = []
         if args.watchdog_silence is not None:
             robot_args = ["--watchdog-silence", str(args.watchdog_silence)]
-        operator_args = []
+        operator_args: list[str] = []
         if args.replan_budget is not None:
             operator_args = ["--replan-budget", str(args.replan_budget)]
         codes, res = run_live(
@@ -165,11 +190,14 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
             _node_flags(args),
             can_channel=args.can_channel,
             fd=not args.classic_can,
+            rt_priority=_rt(args),
             robot_args=robot_args,
             operator_args=operator_args,
         )
         if res is None:
-            print(f"evtele: live: a node failed, exit codes {codes}; logs in {out}", file=sys.stderr)
+            print(
+                f"evtele: live: a node failed, exit codes {codes}; logs in {out}", file=sys.stderr
+            )
             return 1
         s = res.summary
         keys = (
@@ -208,7 +236,9 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
         os.execv(sys.executable, cmd)
         return 0  # pragma: no cover
 
-    p = sub.add_parser("robot", help="run the robot node alone on a shared bus, in real time", **fmt)
+    p = sub.add_parser(
+        "robot", help="run the robot node alone on a shared bus, in real time", **fmt
+    )
     add_run_options(p)
     _add_bus_args(p)
     _add_start_args(p)
@@ -242,6 +272,7 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
     p.add_argument("--out", default="out/live", help="episode folder (merged logs)")
     p.add_argument("--watchdog-silence", type=float, help="passed to the robot node, s")
     p.add_argument("--replan-budget", type=float, help="passed to the operator node, s")
+    _add_rt(p)
     p.set_defaults(func=cmd_live)
 
     p = sub.add_parser("bus", help="a virtual CAN bus for processes: python-can-remote", **fmt)

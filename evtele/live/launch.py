@@ -28,6 +28,17 @@ __all__ = ["LiveRun", "run_live", "node_command"]
 START_LEAD_S = 0.5  # between the start time sent and the start: both must have read it
 
 
+def _fifo(pid: int, priority: int) -> None:
+    """The bridge relays every frame: give it the nodes' real-time priority (if allowed)."""
+    import os
+
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(abs(priority)))
+    except (OSError, AttributeError) as err:
+        if priority > 0:  # asked for, not the default
+            print(f"evtele: live: the bridge keeps the normal priority ({err})", file=sys.stderr)
+
+
 def node_command(side: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "evtele", side, *args]
 
@@ -84,6 +95,7 @@ class LiveRun:
         *,
         can_channel: str | None = None,
         fd: bool = True,
+        rt_priority: int = 0,
         robot_args: list[str] = (),  # type: ignore[assignment]
         operator_args: list[str] = (),  # type: ignore[assignment]
         ready_timeout_s: float = 600.0,
@@ -93,6 +105,7 @@ class LiveRun:
         self.node_args = list(node_args)
         self.can_channel = can_channel
         self.fd = fd
+        self.rt_priority = int(rt_priority)
         self.robot_args = list(robot_args)
         self.operator_args = list(operator_args)
         self.ready_timeout_s = ready_timeout_s
@@ -111,6 +124,8 @@ class LiveRun:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.can_channel is None:
             self.bridge = BusBridge(0, fd=self.fd, log_path=self.out / "bridge.log")
+            if self.rt_priority:
+                _fifo(self.bridge.proc.pid, self.rt_priority)
         for side, extra in (("robot", self.robot_args), ("operator", self.operator_args)):
             args = [
                 *self.node_args,
@@ -118,6 +133,8 @@ class LiveRun:
                 "--out",
                 str(self.out / side),
                 "--wait-start",
+                # negative: the default priority where allowed (the nodes' own default)
+                *(["--rt-priority", str(self.rt_priority)] if self.rt_priority >= 0 else []),
                 *extra,
             ]
             self.children[side] = _Child(side, node_command(side, args), self.out / side)

@@ -136,7 +136,7 @@ def merge_logs(
     robot_dir, operator_dir, out = Path(robot_dir), Path(operator_dir), Path(out_dir)
     try:
         R, rmeta = read_side_log(robot_dir, "robot")
-        O, ometa = read_side_log(operator_dir, "operator")
+        OP, ometa = read_side_log(operator_dir, "operator")
     except FileNotFoundError as err:
         raise EvteleError(f"cannot merge the live logs: {err.filename} is missing") from err
     K = min(int(rmeta["steps_run"]), int(ometa["steps_run"]))
@@ -160,8 +160,8 @@ def merge_logs(
     A["t"] = np.arange(K) * ts
     A["x_true"] = R["x_true"][: K + 1]
     for name in ("x_check", "P_check", "in_flight_ctrl"):
-        A[name] = O[name][:K]
-    in_run = O["ctrl_steps"] < K
+        A[name] = OP[name][:K]
+    in_run = OP["ctrl_steps"] < K
     for name in (
         "ctrl_steps",
         "gamma_ctrl",
@@ -174,11 +174,11 @@ def merge_logs(
         "bytes_ctrl_msg",
         "policy_encoding",
         "k_valid_ctrl",
-        "plan_steps",
+        "sent_steps",
         "replan_compute_s",
         "replan_late",
     ):
-        A[name] = O[name][in_run]
+        A[name] = OP[name][in_run]
     A["x_goal"] = np.asarray(task.x_goal, dtype=float)
     A["ts_s"] = np.asarray(ts)
     div = make_divergence(task.divergence)
@@ -186,19 +186,19 @@ def merge_logs(
     differ = np.zeros(K, dtype=np.int8)
     for k in range(K):
         p_hat = Gaussian(A["x_hat"][k], A["P_hat"][k], k)
-        p_op = Gaussian(A["x_check"][k], A["P_check"][k], int(O["k_check"][k]))
+        p_op = Gaussian(A["x_check"][k], A["P_check"][k], int(OP["k_check"][k]))
         d_est[k] = div(p_hat, p_op)
         differ[k] = not (
-            np.array_equal(O["x_check"][k], R["x_check_robot"][k])
-            and np.array_equal(O["P_check"][k], R["P_check_robot"][k])
-            and np.array_equal(O["u_pred"][k], R["u_pred_robot"][k])
+            np.array_equal(OP["x_check"][k], R["x_check_robot"][k])
+            and np.array_equal(OP["P_check"][k], R["P_check_robot"][k])
+            and np.array_equal(OP["u_pred"][k], R["u_pred_robot"][k])
         )
     A["d_est"] = d_est
     A["predictors_differ"] = differ
     events_r, events_o = _events(rmeta["desync_events"]), _events(ometa["desync_events"])
     A["desync"] = _desync_mask(K, events_r + events_o)
     A.update(_messages(rmeta, ometa, ts))
-    for src in (R, O):
+    for src in (R, OP):
         for name, v in src.items():
             if name.startswith(("robot_", "operator_")):
                 A[name] = v[:K]
@@ -216,12 +216,8 @@ def merge_logs(
         ts_s=ts,
         delta_est=task.delta_est,
         delta_ctrl=task.delta_ctrl,
-        robot=SimpleNamespace(
-            counters=_counters(rmeta["counters"]), desync_events=events_r
-        ),
-        operator=SimpleNamespace(
-            counters=_counters(ometa["counters"]), desync_events=events_o
-        ),
+        robot=SimpleNamespace(counters=_counters(rmeta["counters"]), desync_events=events_r),
+        operator=SimpleNamespace(counters=_counters(ometa["counters"]), desync_events=events_o),
         joint_limits=position_limits(task.load_robot()),
         meta=dict(rmeta["meta"]),
         transport=_Transport(rmeta["transport"], ometa["transport"]),

@@ -2,20 +2,23 @@
 
 The process holds the operator node (predictor, controller C, control
 trigger). Its step ``k`` runs at ``t0 + (k + 1/3) Ts``, the simulator's
-operator phase: take what arrived (estimates (11), receipts), and send what
+operator phase: take what arrived (estimates (11), receipts) and send what
 the node returns.
 
-Replanning runs in a worker thread with its own controller (and its warm
-start), so the 100 Hz loop never waits for iLQG: at a decision step ``k`` the
-loop hands ``x_check_k`` to the worker and goes on. At the first step after
-the worker is done, ``k'``, the node decides (16)-(17) with that policy as
-``pi_k`` -- re-based to start at ``k'``, so it takes effect at ``k'`` plus the
-link's lead, like any policy -- and J is evaluated at ``k'`` on
-``x_check_k'``, exactly as the simulator's node does. A policy that is not
-ready ``replan_budget_s`` after its decision step is late: counted, and still
-used. A decision step that finds the worker still busy is skipped (counted).
-The first policy is designed before the clock starts, from the prior both
-nodes know.
+Replanning never runs in that loop. At a decision step ``k`` the loop hands
+the predictor ``x_check_k`` and the policy timeline to a worker thread, which
+runs the node's own decision (steps 4: iLQG from ``x_check_k``, the trigger
+(16)-(17), the encoding) on a second operator node of the same setup, the
+*planner*, with its own controller and warm start. The decision is the
+simulator's decision at ``k``, except that a policy takes effect
+``replan_budget_s`` later than the link alone would allow: the time the
+worker may take. When the worker is done, the loop gives what the planner
+sent to the node (its timeline and its record of segments awaiting a
+receipt) and sends it. A policy not ready by its budget is late: counted,
+and sent all the same (the robot adopts it late and says so in its receipt,
+and the protocol corrects the record, PROTOCOL.md). A decision step that
+finds the worker still busy is skipped (counted). The first decision, at
+step 0, is made before the clock starts, from the prior both nodes know.
 """
 
 from __future__ import annotations
@@ -24,12 +27,11 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from evtele.live.clock import DeadlineLog, StepClock, start_time_monotonic
+from evtele.live.clock import DeadlineLog, StepClock, realtime_priority, start_time_monotonic
 from evtele.live.common import (
     BusOptions,
     MessageBook,
@@ -41,19 +43,22 @@ from evtele.live.common import (
     wait_for_start,
     write_side_log,
 )
+from evtele.nodes.convert import policy_from_wire
+from evtele.nodes.operator_node import OperatorNode
 from evtele.sim.task import Task
 from evtele.transport.link import PHASES
+from evtele.wire import PolicyMsg
 
-__all__ = ["run_operator", "ReplanWorker", "PlannedController"]
+__all__ = ["run_operator", "ReplanWorker", "adopt_decision"]
 
 OPERATOR_PHASES = (PHASES[1],)
 
 
 class ReplanWorker:
-    """``controller.design(k, x)`` in a thread; one job at a time."""
+    """The planner node's decision at step ``k`` in a thread; one job at a time."""
 
-    def __init__(self, controller) -> None:
-        self.controller = controller
+    def __init__(self, planner: OperatorNode) -> None:
+        self.planner = planner
         self._jobs: queue.Queue = queue.Queue()
         self._results: queue.Queue = queue.Queue()
         self.busy = False
@@ -61,25 +66,31 @@ class ReplanWorker:
         self._thread.start()
 
     def _run(self) -> None:
+        from evtele.live.clock import normal_priority
+
+        normal_priority()  # the loop may run at a real-time priority; replanning must not
         while True:
             job = self._jobs.get()
             if job is None:
                 return
-            k, x = job
+            k = job
             t = time.perf_counter()
+            out: list = []
             try:
-                self.controller.design(k, x)
-                res, err = self.controller.last_result, None
+                dec, err = self.planner.decide(k, out), None
             except Exception as exc:  # reported by the loop; the robot keeps its policy
-                res, err = None, exc
-            self._results.put((k, res, time.perf_counter() - t, err))
+                dec, err = None, exc
+            self._results.put((k, dec, tuple(out), time.perf_counter() - t, err))
 
-    def submit(self, k: int, x: np.ndarray) -> None:
+    def submit(self, k: int, p_check, timeline) -> None:
+        """Decide at ``k`` from the node's predictor ``p_check`` and a copy of its timeline."""
         self.busy = True
-        self._jobs.put((int(k), np.array(x, dtype=float)))
+        self.planner.p_check = p_check
+        self.planner.timeline = timeline.copy()
+        self._jobs.put(int(k))
 
     def poll(self):
-        """``(k, result, compute_s, error)`` of the finished job, or ``None``."""
+        """``(k, decision, outbox, compute_s, error)`` of the finished job, or ``None``."""
         try:
             out = self._results.get_nowait()
         except queue.Empty:
@@ -97,38 +108,21 @@ class ReplanWorker:
         self._thread.join(timeout=10.0)
 
 
-class PlannedController:
-    """What the operator node calls as its controller: :meth:`design` hands out the policy
-    the worker designed (re-based to the step it is used at); costs are evaluated on the
-    loop's own controller instance (the worker's is busy designing)."""
-
-    def __init__(self, controller) -> None:
-        self._own = controller
-        self.k_end = controller.k_end
-        self.last_result = None
-        self._ready = None
-
-    def give(self, result) -> None:
-        self._ready = result
-
-    def design(self, k: int, x: np.ndarray):
-        res = self._ready
-        self._ready = None
-        assert res is not None, "the live loop decides only when a policy is ready"
-        shift = k - int(res.k0)
-        if shift > 0:
-            pol = res.policy
-            from evtele.control.policies import AffinePolicy
-
-            F, r = np.asarray(pol.F), np.asarray(pol.r)
-            i = min(shift, F.shape[0] - 1)
-            policy = AffinePolicy(k, F[i:], r[i:], pol.u_min, pol.u_max)
-            res = replace(res, policy=policy, xs=res.xs[i:], us=res.us[i:], k0=k)
-        self.last_result = res
-        return res.policy
-
-    def cost_of(self, policy, k: int, x: np.ndarray) -> float:
-        return float(self._own.cost_of(policy, k, x))
+def adopt_decision(op: OperatorNode, planner: OperatorNode, outbox) -> None:
+    """Give ``op`` what ``planner`` sent: each segment in its timeline and in its record of
+    segments awaiting a receipt (the node's own bookkeeping when it sends, see
+    :meth:`OperatorNode.decide`), and count the policy as sent."""
+    sent = False
+    for msg in outbox:
+        if not isinstance(msg, PolicyMsg):
+            continue
+        key = (msg.origin_step, msg.k0)
+        op.timeline.add(msg.origin_step, msg.k0, msg.k0, policy_from_wire(msg, op.u_min, op.u_max))
+        op._pending[key] = planner._pending.pop(key)
+        op._pending_min = None
+        sent = True
+    if sent:
+        op.counters.sent += 1
 
 
 def run_operator(
@@ -141,30 +135,36 @@ def run_operator(
     wait_stdin: bool = False,
     latency_s: float | None = None,
     replan_budget_s: float | None = None,
+    rt_priority: int = 0,
 ) -> int:
     """Run the operator node for the task's duration; returns the exit code (0: log written)."""
     out = Path(out_dir)
     stop = StopFlag()
-    # the replanning thread holds the GIL in long stretches: hand it over every ms
-    sys.setswitchinterval(0.001)
+    rt = realtime_priority(rt_priority, "operator")
+    # the replanning thread holds the GIL in long stretches: make it hand it over often
+    sys.setswitchinterval(0.002)
     link = live_link(task, latency_s)
     setup = node_setup(task, seed, bus, link)
-    worker_setup = node_setup(task, seed, bus, link)  # the worker's own controller
+    planner = node_setup(task, seed, bus, link).operator  # decides in the worker
     op, K, ts = setup.operator, setup.n_steps, setup.ts_s
-    budget_s = replan_budget_s if replan_budget_s is not None else min(0.25, task.replan_period_s)
+    budget_s = (
+        replan_budget_s if replan_budget_s is not None else min(0.5, task.replan_period_s / 2)
+    )
     budget_steps = max(1, int(round(budget_s / ts)))
-    planned = PlannedController(op.controller)
-    op.controller = planned
-    worker = ReplanWorker(worker_setup.operator.controller)
+    link_lead = planner.lead_steps
+    assert link_lead is not None
+
+    def lead_steps(k: int, nbytes: int) -> int:
+        # after step 0 (decided before the clock starts) the worker's time comes first
+        return int(link_lead(k, nbytes)) + (budget_steps if k > 0 else 0)
+
+    planner.lead_steps = lead_steps
+    worker = ReplanWorker(planner)
     tr = bus.transport("operator", task.float_format)
     try:
         ep = tr.endpoint("operator")
         book = MessageBook(tr.wire_size)
         nx, nu = op.p_check.n, op.nu
-        # the first policy, from the prior, before the clock starts (pays the JIT caches too)
-        worker.submit(0, op.p_check.mean)
-        first = worker.wait(600.0)
-        planned._own.cost_of(first[1].policy, 0, op.p_check.mean)
         A = {
             "x_check": np.full((K, nx), np.nan),
             "P_check": np.full((K, nx, nx), np.nan),
@@ -172,76 +172,80 @@ def run_operator(
             "u_pred": np.full((K, nu), np.nan),
             "in_flight_ctrl": np.zeros(K, dtype=np.int8),
         }
-        D: dict[str, list] = {
-            k: []
-            for k in (
-                "ctrl_steps",
-                "plan_steps",
-                "gamma_ctrl",
-                "d_ctrl_trigger",
-                "d_ctrl",
-                "J_exec",
-                "J_new",
-                "ilqg_iterations",
-                "replan_failed",
-                "bytes_ctrl_msg",
-                "policy_encoding",
-                "k_valid_ctrl",
-                "replan_compute_s",
-                "replan_late",
+        names = (
+            "ctrl_steps",
+            "sent_steps",
+            "gamma_ctrl",
+            "d_ctrl_trigger",
+            "d_ctrl",
+            "J_exec",
+            "J_new",
+            "ilqg_iterations",
+            "replan_failed",
+            "bytes_ctrl_msg",
+            "policy_encoding",
+            "k_valid_ctrl",
+            "replan_compute_s",
+            "replan_late",
+        )
+        D: dict[str, list] = {n: [] for n in names}
+        late = skipped = errors = 0
+
+        def record(k: int, res) -> tuple:
+            """Log the worker's decision; give the node what it sent; return the outbox."""
+            nonlocal late, errors
+            k_plan, dec, outbox, compute_s, err = res
+            if err is not None or dec is None:
+                errors += 1
+                print(f"evtele: operator: replan at step {k_plan} failed: {err}", file=sys.stderr)
+                return ()
+            adopt_decision(op, planner, outbox)
+            is_late = k - k_plan > (budget_steps if k_plan > 0 else 0)
+            late += is_late
+            values = (
+                k_plan,
+                k,
+                dec.gamma,
+                dec.d_trigger,
+                dec.d_after,
+                dec.J_exec,
+                dec.J_new,
+                dec.iterations,
+                dec.replan_failed,
+                dec.bytes_sent,
+                dec.encoding,
+                dec.k_valid,
+                compute_s,
+                is_late,
             )
-        }
+            for n, v in zip(names, values, strict=True):
+                D[n].append(v)
+            return outbox
+
+        # step 0's decision, before the clock starts (it pays the first-call costs, too)
+        worker.submit(0, op.p_check, op.timeline)
+        first = worker.wait(600.0)
+        first_out = record(0, first)
         log = DeadlineLog(K)
         start_unix = wait_for_start(start_at, wait_stdin, stop)
         clock = StepClock(start_time_monotonic(start_unix), ts, OPERATOR_PHASES, log)
-        ready = first
-        late = skipped = errors = 0
         k_done = 0
         for k in range(K):
             if stop:
                 break
             clock.phase(k, 0)
-            if ready is None:
-                ready = worker.poll()
-            decide = False
-            if ready is not None:
-                k_plan, res, compute_s, err = ready
-                ready = None
-                if err is not None or res is None:
-                    errors += 1
-                    print(f"evtele: operator: replan at step {k_plan} failed: {err}", file=sys.stderr)
-                else:
-                    planned.give(res)
-                    decide = True
             inbox = book.took(ep.receive(), clock.now_s())
-            ost = op.step(k, inbox, decide=decide)
+            ost = op.step(k, inbox, decide=False)
+            book.send(ep, first_out if k == 0 else (), clock.now_s())
             book.send(ep, ost.outbox, clock.now_s())
-            if ost.decision is not None:
-                d = ost.decision
-                is_late = k - k_plan > budget_steps
-                late += is_late
-                for name, v in (
-                    ("ctrl_steps", k),
-                    ("plan_steps", k_plan),
-                    ("gamma_ctrl", d.gamma),
-                    ("d_ctrl_trigger", d.d_trigger),
-                    ("d_ctrl", d.d_after),
-                    ("J_exec", d.J_exec),
-                    ("J_new", d.J_new),
-                    ("ilqg_iterations", d.iterations),
-                    ("replan_failed", d.replan_failed),
-                    ("bytes_ctrl_msg", d.bytes_sent),
-                    ("policy_encoding", d.encoding),
-                    ("k_valid_ctrl", d.k_valid),
-                    ("replan_compute_s", compute_s),
-                    ("replan_late", is_late),
-                ):
-                    D[name].append(v)
+            done = worker.poll() if worker.busy else None
+            if done is not None:
+                book.send(ep, record(k, done), clock.now_s())
             if k > 0 and k % setup.replan_every == 0:
                 if worker.busy:
                     skipped += 1
                 else:
-                    worker.submit(k, ost.p_check.mean)
+                    worker.submit(k, ost.p_check, op.timeline)
             A["x_check"][k] = ost.p_check.mean
             A["P_check"][k] = ost.p_check.cov
             A["k_check"][k] = ost.p_check.k
@@ -258,7 +262,7 @@ def run_operator(
         tr.close()
     dtypes = {
         "ctrl_steps": np.int64,
-        "plan_steps": np.int64,
+        "sent_steps": np.int64,
         "gamma_ctrl": np.int8,
         "ilqg_iterations": np.int64,
         "replan_failed": np.int8,
@@ -267,8 +271,8 @@ def run_operator(
         "k_valid_ctrl": np.int64,
         "replan_late": np.int8,
     }
-    for name, vals in D.items():
-        A[name] = np.asarray(vals, dtype=dtypes.get(name, float))
+    for n, vals in D.items():
+        A[n] = np.asarray(vals, dtype=dtypes.get(n, float))
     A.update(log.arrays("operator"))
     meta = {
         "side": "operator",
@@ -277,6 +281,7 @@ def run_operator(
         "n_steps": K,
         "steps_run": k_done,
         "complete": k_done == K,
+        "rt_priority": rt,
         "stopped_by_signal": stop.signal,
         "start_unix_s": start_unix,
         "loop_wall_s": wall,
@@ -289,7 +294,7 @@ def run_operator(
         "replans_skipped": skipped,
         "replan_errors": errors,
         "replan_budget_s": budget_steps * ts,
-        "first_replan_compute_s": first[2],
+        "first_replan_compute_s": first[3],
     }
     write_side_log(out, "operator", A, meta)
     return 0

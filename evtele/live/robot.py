@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evtele.live.clock import DeadlineLog, StepClock, start_time_monotonic
+from evtele.live.clock import DeadlineLog, StepClock, realtime_priority, start_time_monotonic
 from evtele.live.common import (
     BusOptions,
     MessageBook,
@@ -62,10 +62,12 @@ def run_robot(
     watchdog_silence_s: float | None = None,
     latency_s: float | None = None,
     log_can: bool = True,
+    rt_priority: int = 0,
 ) -> int:
     """Run the robot node for the task's duration; returns the exit code (0: log written)."""
     out = Path(out_dir)
     stop = StopFlag()
+    rt = realtime_priority(rt_priority, "robot")
     link = live_link(task, latency_s)
     setup = node_setup(task, seed, bus, link, watchdog_silence_s=watchdog_silence_s)
     _warm_up(task, seed, bus, link)
@@ -159,6 +161,7 @@ def run_robot(
         "n_steps": K,
         "steps_run": k_done,
         "complete": k_done == K,
+        "rt_priority": rt,
         "stopped_by_signal": stop.signal,
         "start_unix_s": start_unix,
         "loop_wall_s": wall,
