@@ -32,21 +32,24 @@ __all__ = [
 ]
 
 
-def realtime_priority(priority: int, who: str) -> bool:
+def realtime_priority(priority: int, who: str) -> int:
     """Run the calling thread (and the threads it starts later) under SCHED_FIFO at
-    ``priority`` (1..99; 0: leave it alone). Needs CAP_SYS_NICE; without it, say so once
-    on stderr and go on at the normal priority."""
+    ``|priority|`` (1..99; 0: leave it alone); returns the priority it runs at (0: normal).
+
+    Needs CAP_SYS_NICE. Without it, a positive ``priority`` (asked for) says so on stderr;
+    a negative one (the default) falls back quietly."""
     if not priority:
-        return False
+        return 0
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(abs(int(priority))))
     except (OSError, AttributeError) as err:
-        print(
-            f"evtele: {who}: no real-time priority ({err}); running at the normal one",
-            file=sys.stderr,
-        )
-        return False
-    return True
+        if priority > 0:
+            print(
+                f"evtele: {who}: no real-time priority ({err}); running at the normal one",
+                file=sys.stderr,
+            )
+        return 0
+    return abs(int(priority))
 
 
 def normal_priority() -> None:

@@ -84,7 +84,7 @@ def _add_bus_args(p: argparse.ArgumentParser, *, live: bool = False) -> None:
     p.add_argument(
         "--latency",
         type=float,
-        help="latency the nodes' lead times assume, s (default: the task's [link], else 0.01)",
+        help="latency the nodes' lead times assume, s (default: the task's [link], else 0.02)",
     )
 
 

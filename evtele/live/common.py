@@ -34,9 +34,11 @@ __all__ = [
     "READY_LINE",
 ]
 
-#: The latency that the nodes' lead times and timeouts assume on a live bus, s: the
-#: bridge or the kernel's queues plus a node's polling (one phase, Ts/3).
-LIVE_LATENCY_S = 0.01
+#: The latency that the nodes' lead times and timeouts assume on a live bus, s: a node's
+#: polling (one phase, Ts/3) plus the bridge, which relays every frame through two
+#: websockets (measured: a 2.5 kB policy, 40 CAN FD frames, takes 10-40 ms on a loaded
+#: 2-core machine).
+LIVE_LATENCY_S = 0.02
 READY_LINE = "evtele-live: ready"
 
 
