@@ -10,6 +10,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from evtele.errors import ConfigError
@@ -220,6 +221,24 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
         ok = s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"]
         return 0 if ok else GUARANTEE_VIOLATED_EXIT
 
+    def cmd_live_merge(args) -> int:
+        from evtele.live.merge import merge_logs
+
+        task = _task(args, task_from_args)
+        dirs = []
+        for flag, text in (("ROBOT_DIR", args.robot_dir), ("OPERATOR_DIR", args.operator_dir)):
+            d = Path(text)
+            if not d.is_dir():
+                raise ConfigError(f"{flag} {text!r} is not a folder; give an --out of that node")
+            dirs.append(d)
+        out = _out(args.out)
+        s = merge_logs(task, dirs[0], dirs[1], out).summary
+        print(f"wrote {out}/episode.npz and summary.json")
+        ok = s["fact1_settled_ok"] and s["fact2_ok"] and s["predictors_agree"]
+        from evtele.sim.episode import GUARANTEE_VIOLATED_EXIT
+
+        return 0 if ok else GUARANTEE_VIOLATED_EXIT
+
     def cmd_bus(args) -> int:
         from evtele.live.bus import BRIDGE_HOST, _free_port, bridge_url
 
@@ -274,6 +293,16 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
     p.add_argument("--replan-budget", type=float, help="passed to the operator node, s")
     _add_rt(p)
     p.set_defaults(func=cmd_live)
+
+    p = sub.add_parser(
+        "live-merge", help="merge a robot's and an operator's live logs into one episode", **fmt
+    )
+    add_run_options(p)
+    p.add_argument("robot_dir", metavar="ROBOT_DIR", help="the robot node's --out folder")
+    p.add_argument("operator_dir", metavar="OPERATOR_DIR", help="the operator node's --out")
+    p.add_argument("--out", default="out/live", help="episode folder")
+    p.add_argument("--latency", type=float, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_live_merge)
 
     p = sub.add_parser("bus", help="a virtual CAN bus for processes: python-can-remote", **fmt)
     p.add_argument("--port", type=int, default=0, help="TCP port on 127.0.0.1 (0: a free one)")

@@ -6,7 +6,7 @@ operator phase: take what arrived (estimates (11), receipts) and send what
 the node returns.
 
 Replanning never runs in that loop. At a decision step ``k`` the loop hands
-the predictor ``x_check_k`` and the policy timeline to a worker thread, which
+the predictor ``x_check_k`` and the policy timeline to a worker process, which
 runs the node's own decision (steps 4: iLQG from ``x_check_k``, the trigger
 (16)-(17), the encoding) on a second operator node of the same setup, the
 *planner*, with its own controller and warm start. The decision is the
@@ -23,14 +23,13 @@ step 0, is made before the clock starts, from the prior both nodes know.
 
 from __future__ import annotations
 
-import queue
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from evtele.errors import EvteleError
 from evtele.live.clock import DeadlineLog, StepClock, realtime_priority, start_time_monotonic
 from evtele.live.common import (
     BusOptions,
@@ -54,71 +53,118 @@ __all__ = ["run_operator", "ReplanWorker", "adopt_decision"]
 OPERATOR_PHASES = (PHASES[1],)
 
 
+def _planner_main(conn, task: Task, seed: int, bus: BusOptions, link, budget_steps: int) -> None:
+    """The worker process: a planner node of the same setup, deciding on request.
+
+    It ends when the operator closes its end of the pipe, or dies (end of file).
+    """
+    from evtele.live.clock import normal_priority
+
+    normal_priority()  # the loop may run at a real-time priority; replanning must not
+    planner = node_setup(task, seed, bus, link).operator
+    link_lead = planner.lead_steps
+    assert link_lead is not None
+
+    def lead_steps(k: int, nbytes: int) -> int:
+        # after step 0 (decided before the clock starts) the worker's time comes first
+        return int(link_lead(k, nbytes)) + (budget_steps if k > 0 else 0)
+
+    planner.lead_steps = lead_steps
+    conn.send("ready")
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        k, p_check, timeline = job
+        planner.p_check = p_check
+        planner.timeline = timeline
+        t = time.perf_counter()
+        out: list = []
+        try:
+            dec, err = planner.decide(k, out), None
+        except Exception as exc:  # reported by the loop; the robot keeps its policy
+            dec, err = None, f"{type(exc).__name__}: {exc}"
+        pending = {}
+        for msg in out:
+            if isinstance(msg, PolicyMsg):
+                key = (msg.origin_step, msg.k0)
+                pending[key] = planner._pending.pop(key)
+        try:
+            conn.send((k, dec, tuple(out), pending, time.perf_counter() - t, err))
+        except (BrokenPipeError, OSError):
+            return
+
+
 class ReplanWorker:
-    """The planner node's decision at step ``k`` in a thread; one job at a time."""
+    """The planner node's decision at step ``k`` in a worker process; one job at a time.
 
-    def __init__(self, planner: OperatorNode) -> None:
-        self.planner = planner
-        self._jobs: queue.Queue = queue.Queue()
-        self._results: queue.Queue = queue.Queue()
+    A process, not a thread: a thread holding the GIL while the system preempts
+    it would stall the loop however high the loop's priority.
+    """
+
+    def __init__(self, task: Task, seed: int, bus: BusOptions, link, budget_steps: int) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.proc = ctx.Process(
+            target=_planner_main,
+            args=(child, task, seed, bus, link, budget_steps),
+            name="evtele-replan",
+            daemon=True,
+        )
+        self.proc.start()
+        child.close()
         self.busy = False
-        self._thread = threading.Thread(target=self._run, name="evtele-replan", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        from evtele.live.clock import normal_priority
-
-        normal_priority()  # the loop may run at a real-time priority; replanning must not
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            k = job
-            t = time.perf_counter()
-            out: list = []
-            try:
-                dec, err = self.planner.decide(k, out), None
-            except Exception as exc:  # reported by the loop; the robot keeps its policy
-                dec, err = None, exc
-            self._results.put((k, dec, tuple(out), time.perf_counter() - t, err))
+        if not self._conn.poll(600.0):
+            raise EvteleError("the replanning process did not start")
+        if self._conn.recv() != "ready":
+            raise EvteleError("the replanning process did not start")
 
     def submit(self, k: int, p_check, timeline) -> None:
-        """Decide at ``k`` from the node's predictor ``p_check`` and a copy of its timeline."""
+        """Decide at ``k`` from the node's predictor ``p_check`` and its timeline (copied)."""
         self.busy = True
-        self.planner.p_check = p_check
-        self.planner.timeline = timeline.copy()
-        self._jobs.put(int(k))
+        self._conn.send((int(k), p_check, timeline))
 
     def poll(self):
-        """``(k, decision, outbox, compute_s, error)`` of the finished job, or ``None``."""
-        try:
-            out = self._results.get_nowait()
-        except queue.Empty:
+        """``(k, decision, outbox, pending, compute_s, error)`` of the finished job, or None."""
+        if not self._conn.poll():
             return None
         self.busy = False
-        return out
+        return self._conn.recv()
 
     def wait(self, timeout_s: float):
-        out = self._results.get(timeout=timeout_s)
+        if not self._conn.poll(timeout_s):
+            raise EvteleError(f"the replanning process gave no decision in {timeout_s} s")
         self.busy = False
-        return out
+        return self._conn.recv()
 
     def close(self) -> None:
-        self._jobs.put(None)
-        self._thread.join(timeout=10.0)
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._conn.close()
+        self.proc.join(timeout=10.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=5.0)
 
 
-def adopt_decision(op: OperatorNode, planner: OperatorNode, outbox) -> None:
-    """Give ``op`` what ``planner`` sent: each segment in its timeline and in its record of
-    segments awaiting a receipt (the node's own bookkeeping when it sends, see
-    :meth:`OperatorNode.decide`), and count the policy as sent."""
+def adopt_decision(op: OperatorNode, outbox, pending: dict) -> None:
+    """Give ``op`` what the planner sent: each segment in its timeline and, from
+    ``pending``, in its record of segments awaiting a receipt (the node's own bookkeeping
+    when it sends, see :meth:`OperatorNode.decide`), and count the policy as sent."""
     sent = False
     for msg in outbox:
         if not isinstance(msg, PolicyMsg):
             continue
         key = (msg.origin_step, msg.k0)
         op.timeline.add(msg.origin_step, msg.k0, msg.k0, policy_from_wire(msg, op.u_min, op.u_max))
-        op._pending[key] = planner._pending.pop(key)
+        op._pending[key] = pending[key]
         op._pending_min = None
         sent = True
     if sent:
@@ -140,27 +186,21 @@ def run_operator(
     """Run the operator node for the task's duration; returns the exit code (0: log written)."""
     out = Path(out_dir)
     stop = StopFlag()
-    rt = realtime_priority(rt_priority, "operator")
-    # the replanning thread holds the GIL in long stretches: make it hand it over often
-    sys.setswitchinterval(0.002)
     link = live_link(task, latency_s)
     setup = node_setup(task, seed, bus, link)
-    planner = node_setup(task, seed, bus, link).operator  # decides in the worker
     op, K, ts = setup.operator, setup.n_steps, setup.ts_s
     budget_s = (
         replan_budget_s if replan_budget_s is not None else min(0.5, task.replan_period_s / 2)
     )
     budget_steps = max(1, int(round(budget_s / ts)))
-    link_lead = planner.lead_steps
-    assert link_lead is not None
-
-    def lead_steps(k: int, nbytes: int) -> int:
-        # after step 0 (decided before the clock starts) the worker's time comes first
-        return int(link_lead(k, nbytes)) + (budget_steps if k > 0 else 0)
-
-    planner.lead_steps = lead_steps
-    worker = ReplanWorker(planner)
-    tr = bus.transport("operator", task.float_format)
+    # the worker first: it must not inherit the loop's real-time priority while it starts
+    worker = ReplanWorker(task, seed, bus, link, budget_steps)
+    try:
+        rt = realtime_priority(rt_priority, "operator")
+        tr = bus.transport("operator", task.float_format)
+    except BaseException:
+        worker.close()
+        raise
     try:
         ep = tr.endpoint("operator")
         book = MessageBook(tr.wire_size)
@@ -194,12 +234,12 @@ def run_operator(
         def record(k: int, res) -> tuple:
             """Log the worker's decision; give the node what it sent; return the outbox."""
             nonlocal late, errors
-            k_plan, dec, outbox, compute_s, err = res
+            k_plan, dec, outbox, pending, compute_s, err = res
             if err is not None or dec is None:
                 errors += 1
                 print(f"evtele: operator: replan at step {k_plan} failed: {err}", file=sys.stderr)
                 return ()
-            adopt_decision(op, planner, outbox)
+            adopt_decision(op, outbox, pending)
             is_late = k - k_plan > (budget_steps if k_plan > 0 else 0)
             late += is_late
             values = (
@@ -294,7 +334,7 @@ def run_operator(
         "replans_skipped": skipped,
         "replan_errors": errors,
         "replan_budget_s": budget_steps * ts,
-        "first_replan_compute_s": first[3],
+        "first_replan_compute_s": first[4],
     }
     write_side_log(out, "operator", A, meta)
     return 0
