@@ -266,6 +266,10 @@ def run_operator(
         worker.submit(0, op.p_check, op.timeline)
         first = worker.wait(600.0)
         first_out = record(0, first)
+        # pay the first-call costs (JIT caches) of the codec and the predictor before the clock
+        for msg in first_out:
+            tr.codec.roundtrip(msg, 0)
+        op.predictor.predict(op.p_check, op.input_for_predictor(0))
         log = DeadlineLog(K)
         start_unix = wait_for_start(start_at, wait_stdin, stop)
         clock = StepClock(start_time_monotonic(start_unix), ts, OPERATOR_PHASES, log)
