@@ -121,12 +121,12 @@ def test_merge_finds_predictors_that_disagree_at_a_settled_step(live_episode, tm
 
 
 def _run_and_kill(tmp_path: Path, victim: str, robot_args: list[str] = ()):
-    duration = 3.0
+    duration = 2.0
     with LiveRun(
         _task(duration), tmp_path, _node_args(duration), robot_args=list(robot_args)
     ) as run:
         run.start()
-        time.sleep(0.5 + 1.0)  # the start lead, then a second of the episode
+        time.sleep(0.5 + 0.7)  # the start lead, then 0.7 s of the episode
         run.children[victim].proc.send_signal(signal.SIGKILL)
         codes = run.wait(duration + 60.0)
     return codes
@@ -139,8 +139,8 @@ def test_killed_operator_leaves_the_robot_held_by_its_watchdog(tmp_path):
     A, meta = read_side_log(tmp_path / "robot", "robot")
     assert meta["complete"] and meta["stopped_by_signal"] is None
     K = meta["n_steps"]
-    # from 0.2 s after the kill on, the safe action holds the arm
-    assert A["watchdog"][int(0.5 * K) :].all()
+    # from 0.2 s after the kill on (at the latest), the safe action holds the arm
+    assert A["watchdog"][int(0.6 * K) :].all()
     assert np.abs(A["x_true"][-1, 2:]).max() < 0.05  # joint velocities, rad/s
     assert not (tmp_path / "operator" / "operator.json").exists()
 

@@ -73,8 +73,16 @@ def _add_bus_args(p: argparse.ArgumentParser, *, live: bool = False) -> None:
     from evtele.transport.config import _bitrate_arg
 
     if not live:
-        p.add_argument("--bus", help="bridge url from 'evtele bus', e.g. ws://127.0.0.1:54701/")
-    p.add_argument("--can-channel", help="a SocketCAN interface instead, e.g. vcan0 or can0")
+        p.add_argument(
+            "--bus",
+            help="bridge url from 'evtele bus', e.g. ws://127.0.0.1:54701/ (default: none; "
+            "give it or --can-channel)",
+        )
+    p.add_argument(
+        "--can-channel",
+        help="a SocketCAN interface, e.g. vcan0 or can0 (default: none; "
+        + ("a python-can-remote bridge on 127.0.0.1)" if live else "give it or --bus)"),
+    )
     p.add_argument(
         "--classic-can", action="store_true", help="classic CAN frames (default: CAN FD)"
     )
@@ -122,7 +130,7 @@ def _rt(args) -> int:
 
 def _task(args, task_from_args: Callable):
     task = task_from_args(args)
-    if args.latency is not None and not (0 <= args.latency < 10):
+    if getattr(args, "latency", None) is not None and not (0 <= args.latency < 10):
         raise ConfigError(f"--latency {args.latency}: give a time in seconds in [0, 10)")
     return task
 
@@ -279,7 +287,7 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
         "--replan-budget",
         type=float,
         help="a policy not ready this long after its decision step is late, s "
-        "(default: min(0.25, replanning period))",
+        "(default: min(0.5, replanning period / 2))",
     )
     p.set_defaults(func=cmd_operator)
 
@@ -289,8 +297,16 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
     add_run_options(p)
     _add_bus_args(p, live=True)
     p.add_argument("--out", default="out/live", help="episode folder (merged logs)")
-    p.add_argument("--watchdog-silence", type=float, help="passed to the robot node, s")
-    p.add_argument("--replan-budget", type=float, help="passed to the operator node, s")
+    p.add_argument(
+        "--watchdog-silence",
+        type=float,
+        help="passed to the robot node, s (default: the task's, else never)",
+    )
+    p.add_argument(
+        "--replan-budget",
+        type=float,
+        help="passed to the operator node, s (default: min(0.5, replanning period / 2))",
+    )
     _add_rt(p)
     p.set_defaults(func=cmd_live)
 
@@ -301,7 +317,6 @@ def add_live_commands(sub: Any, fmt: dict, add_run_options: Callable, task_from_
     p.add_argument("robot_dir", metavar="ROBOT_DIR", help="the robot node's --out folder")
     p.add_argument("operator_dir", metavar="OPERATOR_DIR", help="the operator node's --out")
     p.add_argument("--out", default="out/live", help="episode folder")
-    p.add_argument("--latency", type=float, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_live_merge)
 
     p = sub.add_parser("bus", help="a virtual CAN bus for processes: python-can-remote", **fmt)
