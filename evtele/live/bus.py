@@ -177,9 +177,10 @@ class LiveCanTransport(CanTransport):
         self._tmpdir = None
         self._monitor = None
         self._idle_since = None
-        self.log_path = Path(log_path) if log_path is not None else None
+        # no monitor (and no candump log) without a log path
+        self.log_path = Path(log_path) if log_path is not None else Path()
         try:
-            if self.log_path is not None:
+            if log_path is not None:
                 self.log_path.parent.mkdir(parents=True, exist_ok=True)
                 self._monitor = _BusMonitor(self, self.log_path)
             self._endpoints[side] = CanEndpoint(self, side)
@@ -208,6 +209,6 @@ class LiveCanTransport(CanTransport):
         return True  # a node alone cannot see its peer's stacks; nothing waits for them
 
     def write_artifacts(self, out_dir: str | Path) -> list[Path]:
-        if self._monitor is None or self.log_path is None:
+        if self._monitor is None:
             return []
         return super().write_artifacts(out_dir)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -304,7 +305,7 @@ def run_operator(
     finally:
         worker.close()
         tr.close()
-    dtypes = {
+    dtypes: dict[str, Any] = {
         "ctrl_steps": np.int64,
         "sent_steps": np.int64,
         "gamma_ctrl": np.int8,
