@@ -28,7 +28,13 @@ from evtele.errors import EvteleError
 from evtele.estimation.belief import Gaussian
 from evtele.live.common import read_side_log
 from evtele.nodes.base import DesyncEvent, NodeCounters
-from evtele.sim.episode import EpisodeResult, _desync_mask, _summarize, write_episode
+from evtele.sim.episode import (
+    EpisodeResult,
+    _desync_mask,
+    _summarize,
+    package_versions,
+    write_episode,
+)
 from evtele.sim.task import Task
 from evtele.transport.base import bus_timing
 from evtele.transport.timing import LinkModel
@@ -252,6 +258,7 @@ def merge_logs(
             "bus": rmeta["bus"],
         }
     )
+    summary["versions"] = package_versions()
     res = EpisodeResult(A, summary)
     write_episode(res, out)
     can_log = robot_dir / "can.log"

@@ -95,7 +95,9 @@ def run_robot(
             "bytes_est_msg": np.zeros(K, dtype=np.int64),
             "watchdog": np.zeros(K, dtype=np.int8),
         }
-        A["x_true"][0] = driver.true_state()
+        x0 = driver.true_state()
+        if x0 is not None:
+            A["x_true"][0] = x0
         log = DeadlineLog(K)
         start_unix = wait_for_start(start_at, wait_stdin, stop)
         clock = StepClock(start_time_monotonic(start_unix), ts, ROBOT_PHASES, log)
@@ -138,14 +140,15 @@ def run_robot(
                 tr.wire_size(m) for m in sensed.outbox if isinstance(m, EstimateMsg)
             )
             A["in_flight_est"][k] = flight_before or rn.estimate_in_flight
-            x = driver.true_state()
-            realized += float(setup.stage_cost(k, A["x_true"][k], u))
+            x = driver.true_state()  # None for a robot that does not know it
+            if x is not None:
+                realized += float(setup.stage_cost(k, A["x_true"][k], u))
+                A["x_true"][k + 1] = x
             rn.propagate(u)
-            A["x_true"][k + 1] = x
             clock.done()
             k_done = k + 1
         wall = clock.now_s()
-        if k_done == K:
+        if k_done == K and x0 is not None:
             realized += float(setup.terminal_cost(A["x_true"][K]))
         rn.close_events(k_done)
         time.sleep(0.05)  # let the last receipts leave before the bus closes
@@ -165,7 +168,7 @@ def run_robot(
         "stopped_by_signal": stop.signal,
         "start_unix_s": start_unix,
         "loop_wall_s": wall,
-        "realized_cost": realized if k_done == K else None,
+        "realized_cost": realized if k_done == K and x0 is not None else None,
         "counters": counters_json(rn.counters),
         "desync_events": events_json(rn.desync_events),
         "messages": book.to_json(),
