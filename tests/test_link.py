@@ -306,6 +306,52 @@ def test_a_later_receipt_covers_the_lost_receipts_of_earlier_segments():
     assert res.summary["predictors_agree"]
 
 
+class _ExpiredSegmentLink(TimedLink):
+    """Timed, lossless, segments of 10 steps; one segment of the first policy after step 50
+    reaches the robot only 15 steps after its last step."""
+
+    def __init__(self, transport, ts_s) -> None:
+        super().__init__(transport, ts_s, LinkSettings("timed", latency_s=0.02, segment_steps=10))
+        self.held: list[tuple[float, PolicyMsg]] = []
+        self.key: tuple[int, int] | None = None
+
+    def submit(self, side, msgs, t_s):
+        keep = []
+        for m in msgs:
+            if (
+                isinstance(m, PolicyMsg)
+                and m.origin_step >= 50
+                and self.key in (None, (m.origin_step, m.k0))
+            ):
+                if self.key is None and m.k0 > m.origin_step + 10:
+                    self.key = (m.origin_step, m.k0)
+                if self.key == (m.origin_step, m.k0):
+                    self.held.append(((m.k0 + m.horizon + 15) * self.ts_s, m))
+                    continue
+            keep.append(m)
+        due = [m for t, m in self.held if t <= t_s]
+        self.held = [(t, m) for t, m in self.held if t > t_s]
+        super().submit(side, keep, t_s)
+        if due:
+            super().submit("operator", due, t_s)
+
+
+def test_a_segment_that_arrives_after_its_last_step_is_refused_and_the_operator_drops_it():
+    task = _paper(duration_s=3.0, delta_est=0.5, delta_ctrl=0.0, replan_period_s=0.5)
+    setup = build_setup(task, 5, link=LinkSettings("timed", latency_s=0.02, segment_steps=10))
+    link = _ExpiredSegmentLink(setup.transport, task.ts_s)
+    setup.link = link
+    res = run_closed_loop(setup)
+    assert link.key is not None
+    rn, op = setup.robot, setup.operator
+    assert rn.counters.expired_policies >= 1 and res.summary["expired_policies"] >= 1
+    assert rn.timeline.find(*link.key) is None  # it never took effect on the robot
+    assert op.timeline.find(*link.key) is None  # the operator took it out of its record
+    assert link.key not in op._pending  # and stopped sending it
+    assert op.counters.desyncs_detected >= 1  # its predictor had assumed it: found by itself
+    assert res.summary["predictors_agree"] and res.summary["fact1_settled_ok"]
+
+
 def test_a_segment_held_past_its_end_keeps_its_last_row_for_the_gap_then_the_watchdog():
     from evtele.control.policies import AffinePolicy
     from evtele.control.safe import Watchdog

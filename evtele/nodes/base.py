@@ -24,6 +24,7 @@ class NodeCounters:
     receipts: int = 0  # receipts that confirmed something this node sent
     receipts_covered: int = 0  # operator: segments confirmed by a later receipt's cover
     late_policies: int = 0  # robot: policies that arrived after their first step
+    expired_policies: int = 0  # robot: segments that arrived after their last step (REFUSED)
     desyncs_detected: int = 0  # times this node found the two predictors disagreeing
     rejected: Counter = field(default_factory=Counter)
 

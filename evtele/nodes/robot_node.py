@@ -249,6 +249,24 @@ class RobotNode:
                 self.counters.reject("unexpected_type")
 
     def _on_policy(self, k: int, msg: PolicyMsg, out: list[Message]) -> None:
+        if msg.horizon > 1 and k >= msg.k0 + msg.horizon:
+            # Every step of it is past: it cannot take effect. Say so (REFUSED), so the
+            # operator corrects its record instead of sending it for ever.
+            key = (msg.origin_step, int(msg.k0))
+            earlier = self._receipts.get(key)
+            if earlier is None:
+                if (
+                    policy_from_msg(
+                        msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters
+                    )
+                    is None
+                ):
+                    return  # malformed: rejected and counted
+                self.counters.expired_policies += 1
+                earlier = ReceiptMsg(MsgType.POLICY, key[1], k, ReceiptStatus.REFUSED, key[0])
+                self._receipts[key] = earlier
+            out.append(earlier)
+            return
         pol = policy_from_msg(
             msg, self.p_hat.n, self.nu, self.u_min, self.u_max, k, self.counters, self.limits
         )

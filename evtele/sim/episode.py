@@ -312,6 +312,7 @@ def _summarize(setup: EpisodeSetup, A, realized: float, wall: float, link: Link)
         "retransmissions_est": int(rn.counters.retransmissions),
         "retransmissions_ctrl": int(op.counters.retransmissions),
         "late_policies": int(rn.counters.late_policies),
+        "expired_policies": int(rn.counters.expired_policies),  # arrived after their last step
         "desync_events": len(events),
         "desync_steps": int(sum(ev.steps for ev in events)),
         "desync_max_steps": int(max((ev.steps for ev in events), default=0)),

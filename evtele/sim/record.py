@@ -235,6 +235,12 @@ SUMMARY_KEYS: tuple[Field, ...] = (
     S("retransmissions_est", "int", "message", "retransmitted estimates"),
     S("retransmissions_ctrl", "int", "message", "retransmitted policies"),
     S("late_policies", "int", "message", "policies that arrived after the step they start"),
+    S(
+        "expired_policies",
+        "int",
+        "message",
+        "policy segments that arrived after their last step: answered REFUSED, never in force",
+    ),
     S("authenticated", "bool", "-", "every message carried a MAC and freshness (a key)"),
     S("accepted_est", "int", "message", "estimates the operator accepted"),
     S("accepted_ctrl", "int", "message", "policies the robot accepted"),
@@ -262,6 +268,13 @@ SUMMARY_KEYS: tuple[Field, ...] = (
     S("messages_lost_by_kind", "dict", "message", "lost messages per kind"),
     S("frames_lost", "int", "frame", "frames the link lost"),
     S("frames_link", "int", "frame", "frames the timed link sent", required=False),
+    S(
+        "messages_coalesced",
+        "int",
+        "message",
+        "resends that found their earlier copy still waiting in the sender's queue",
+        required=False,
+    ),
     S("link_bus_time_s", "float", "s", "bus time the link model ran"),
     S("link_bus_load", "float", "-", "link bus time / episode time"),
 )
