@@ -10,6 +10,10 @@ object.
 
     python tools/bench_link.py                 # 20 seeds, CAN FD 500 kbit/s / 2 Mbit/s
     python tools/bench_link.py --seeds 5 --classic
+    python tools/bench_link.py --grid out/robustness   # + the robustness grid (resumable)
+
+With ``--grid DIR`` it also runs (or completes) ``evtele robustness`` in DIR
+with ``--seeds`` runs per point and puts its table into the JSON line.
 """
 
 from __future__ import annotations
@@ -48,18 +52,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--duration", type=float, default=None, help="shorter episodes, s")
     ap.add_argument("--classic", action="store_true", help="classic CAN 500 kbit/s, not FD")
+    ap.add_argument("--grid", help="also run the robustness grid in this folder (resumable)")
+    ap.add_argument("--jobs", type=int, default=0, help="processes for --grid (0 = all cores)")
+    ap.add_argument("--skip-configs", action="store_true", help="only the --grid")
     args = ap.parse_args(argv)
     task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
     if args.duration:
         task = task.with_overrides(duration_s=args.duration)
     fd = not args.classic
     t0 = time.perf_counter()
-    base = {s: _run(task, s, fd) for s in range(args.seeds)}
+    base = {} if args.skip_configs else {s: _run(task, s, fd) for s in range(args.seeds)}
     out: dict[str, object] = {
         "seeds": args.seeds,
         "bus": "classic 500k" if args.classic else "FD 500k/2M",
     }
-    for name, link in CONFIGS.items():
+    for name, link in ({} if args.skip_configs else CONFIGS).items():
         rows = [_run(task, s, fd, **link) for s in range(args.seeds)]
         err = np.array([r["final_error"] for r in rows])
         err0 = np.array([base[s]["final_error"] for s in range(args.seeds)])
@@ -98,6 +105,30 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}:")
         for k, v in fig.items():
             print(f"  {k:<34} {v:.4g}" if isinstance(v, float) else f"  {k:<34} {v}")
+    if args.grid:
+        from evtele.experiments.robustness import markdown_table, run_robustness
+
+        _, rows, csv_path, png = run_robustness(
+            out_dir=args.grid,
+            runs=args.seeds,
+            duration_s=args.duration,
+            classic=args.classic,
+            jobs=args.jobs,
+        )
+        print(markdown_table(rows), end="")
+        print(f"  {csv_path}, {png}")
+        keep = ("R_est", "messages", "retransmissions", "final_error", "realized_cost", "settled")
+        out["grid"] = [
+            {
+                "loss": r["loss"],
+                "latency_s": r["latency_s"],
+                "n_runs": r["n_runs"],
+                "fact1_settled_ok": r["fact1_settled_ok"],
+                "desync_max_steps_mean": r["desync_max_steps_mean"],
+                **{f"{m}_mean": r[f"{m}_mean"] for m in keep},
+            }
+            for r in rows
+        ]
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out, sort_keys=True))
     return 0
