@@ -241,10 +241,19 @@ class OperatorNode:
         changed = self.timeline.correct(sent.origin, sent.k0, k_sw)
         if changed is None:
             return
-        # The operator's predictor assumed the segment from k0 on: a desync it found itself.
-        self.counters.desyncs_detected += 1
-        self.desync_events.append(DesyncEvent("operator", sent.k0, k))
+        # The operator's predictor assumed the segment from k0 on: a desync it found itself,
+        # unless the rebuilt predictor is the same (a newer estimate, or a newer segment in
+        # force, made the record's error irrelevant), in which case it ended with that estimate.
+        before = self.p_check
         self._rebuild_from(changed, k)
+        same = np.array_equal(before.mean, self.p_check.mean) and np.array_equal(
+            before.cov, self.p_check.cov
+        )
+        end = max(sent.k0, self._base.k) if same else k
+        if end <= sent.k0:
+            return  # it never changed an input the predictor used: no desync
+        self.counters.desyncs_detected += 1
+        self.desync_events.append(DesyncEvent("operator", sent.k0, end))
 
     # ---------------------------------------------------------- step 4
     def decide(self, k: int, out: list[Message]) -> ControlDecision:
