@@ -352,6 +352,36 @@ def test_a_segment_that_arrives_after_its_last_step_is_refused_and_the_operator_
     assert res.summary["predictors_agree"] and res.summary["fact1_settled_ok"]
 
 
+class _RecordingLink(TimedLink):
+    """Timed and lossless, segments of 10 steps; records (step, k0) of every policy sent."""
+
+    def __init__(self, transport, ts_s) -> None:
+        super().__init__(transport, ts_s, LinkSettings("timed", latency_s=0.02, segment_steps=10))
+        self.sent: list[tuple[int, int]] = []
+
+    def submit(self, side, msgs, t_s):
+        k = round(t_s / self.ts_s - 1 / 3)
+        self.sent += [(k, m.k0) for m in msgs if isinstance(m, PolicyMsg)]
+        super().submit(side, msgs, t_s)
+
+
+def test_segments_further_ahead_than_the_robot_accepts_are_sent_later():
+    import dataclasses
+
+    task = _paper(duration_s=3.0, delta_est=0.5, delta_ctrl=0.0, replan_period_s=1.0)
+    setup = build_setup(task, 6, link=LinkSettings("timed", latency_s=0.02, segment_steps=10))
+    link = _RecordingLink(setup.transport, task.ts_s)
+    setup.link = link
+    limits = dataclasses.replace(setup.robot.limits, max_lead_steps=100)
+    setup.robot.limits = setup.operator.limits = limits
+    res = run_closed_loop(setup)
+    assert max(k0 - k for k, k0 in link.sent) <= 100  # none beyond what the robot accepts
+    assert max(k0 for _, k0 in link.sent) > 250  # yet the whole horizon went, step by step
+    assert setup.robot.counters.rejected.get("implausible", 0) == 0
+    assert setup.operator.counters.retransmissions == 0  # a held segment's send is its first
+    assert res.summary["predictors_agree"] and res.summary["watchdog_steps"] <= 5
+
+
 def test_a_segment_held_past_its_end_keeps_its_last_row_for_the_gap_then_the_watchdog():
     from evtele.control.policies import AffinePolicy
     from evtele.control.safe import Watchdog

@@ -93,6 +93,7 @@ class _SentSegment:
     k0: int
     resend_at: int
     resends: int = 0
+    held: bool = False  # not sent yet: it starts further ahead than the robot accepts
 
 
 class OperatorNode:
@@ -306,10 +307,15 @@ class OperatorNode:
                 decoded = policy_from_wire(msg, self.u_min, self.u_max)
                 origin = msg.origin_step
                 self.timeline.add(origin, msg.k0, msg.k0, decoded)
-                self._pending[(origin, msg.k0)] = _SentSegment(
-                    msg, origin, msg.k0, max(due, msg.k0) + self.receipt_timeout
-                )
+                sent = _SentSegment(msg, origin, msg.k0, max(due, msg.k0) + self.receipt_timeout)
+                self._pending[(origin, msg.k0)] = sent
                 self._pending_min = None
+                lead_limit = self._lead_limit()
+                if lead_limit is not None and msg.k0 > k + lead_limit:
+                    # the robot refuses a segment this far ahead (plausibility): send it later
+                    sent.held = True
+                    sent.resend_at = msg.k0 - lead_limit
+                    continue
                 out.append(msg)
             executed = self._executed(self.timeline, k, k_end, new)
             # The operator adopts what it sent, so pi_k is the decoded policy.
@@ -439,6 +445,13 @@ class OperatorNode:
                 return seg.policy
         return TimelinePolicy(timeline, k, k_end, like.u_min, like.u_max)
 
+    def _lead_limit(self) -> int | None:
+        """Steps ahead the robot accepts a segment from, with a margin (None: no limit)."""
+        limit = getattr(self.limits, "max_lead_steps", None)
+        if limit is None:
+            return None
+        return max(1, int(limit) - 2 * self.receipt_timeout)
+
     def _resend_due(self, k: int, out: list[Message]) -> None:
         """Send again what has no receipt in time: the steps the robot needs next first, a
         few per step; a segment whose steps are all past only settles the record, so at
@@ -455,6 +468,11 @@ class OperatorNode:
         if len(chosen) < self.max_resends_per_step:
             chosen += sorted((p for p in due if past(p)), key=lambda p: p.k0)[:1]
         for sent in chosen:
+            if sent.held:  # its first time on the link
+                sent.held = False
+                sent.resend_at = sent.k0 + self.receipt_timeout
+                out.append(sent.msg)
+                continue
             sent.resends += 1
             # a segment in force (or about to be) goes again every timeout; one further
             # ahead, or in the past, backs off, so a dead link is not flooded
