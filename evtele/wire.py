@@ -129,7 +129,7 @@ class MsgType(IntEnum):
 
 
 _WIDTH = {"float32": 4, "float64": 8}
-_DTYPE = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
+_DTYPE: dict[str, np.dtype[np.floating]] = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 
 
 def crc32(data: bytes | bytearray | memoryview) -> int:

@@ -1,5 +1,6 @@
 """mypy passes on the package with the configuration in pyproject.toml: strict on the
-maths (robot, estimation, divergence, control, triggers), lenient elsewhere."""
+maths (robot, estimation, divergence, control, triggers) and the nodes, lenient elsewhere;
+the nodes, the transports and the wire are checked, never ignored."""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ MATHS = [
     "evtele.divergence",
     "evtele.control.*",
     "evtele.triggers",
+    "evtele.nodes.*",
 ]
+CHECKED = ["evtele.nodes.*", "evtele.transport.*", "evtele.wire"]
 
 
 def _overrides() -> list[dict]:
@@ -30,6 +33,8 @@ def test_the_maths_is_in_the_strict_set_and_never_ignored():
     assert strict[0].get("disallow_untyped_calls") and strict[0].get("check_untyped_defs")
     ignored = {m for o in _overrides() if o.get("ignore_errors") for m in o["module"]}
     assert not ignored & set(MATHS)
+    assert not ignored & set(CHECKED)
+    assert not any(m.startswith(("evtele.nodes", "evtele.transport")) for m in ignored)
 
 
 @pytest.mark.slow

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import TypeVar
+
+_M = TypeVar("_M")
 
 __all__ = ["NodeCounters", "DesyncEvent", "identity_wire"]
 
@@ -53,6 +56,6 @@ class DesyncEvent:
         return max(0, self.end - self.start)
 
 
-def identity_wire(msg):
+def identity_wire(msg: _M) -> _M:
     """A wire image that changes nothing (for nodes used without a codec)."""
     return msg

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evtele.control.policies import AffinePolicy
+from evtele.control.policies import AffinePolicy, Policy
 from evtele.estimation.belief import Gaussian
 from evtele.nodes.base import NodeCounters
 from evtele.security.plausibility import Plausibility, estimate_problem, policy_problem
@@ -37,7 +37,7 @@ def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
 
 
 def belief_from_msg_checked(
-    msg, n: int, k: int, counters: NodeCounters, limits: Plausibility | None = None
+    msg: object, n: int, k: int, counters: NodeCounters, limits: Plausibility | None = None
 ) -> Gaussian | None:
     """The belief in ``msg`` if it is an estimate the operator can use at step ``k``.
 
@@ -71,7 +71,9 @@ def belief_from_msg_checked(
     return Gaussian(mean, cov, int(msg.step))
 
 
-def policy_msg(policy, origin: int | None = None, x_ref: np.ndarray | None = None) -> PolicyMsg:
+def policy_msg(
+    policy: Policy, origin: int | None = None, x_ref: np.ndarray | None = None
+) -> PolicyMsg:
     """Any policy with per-step ``F [M, nu, nx]`` and ``r [M, nu]`` (eq. 10).
 
     With ``origin`` (the decision step of the policy it belongs to) the
@@ -85,13 +87,13 @@ def policy_msg(policy, origin: int | None = None, x_ref: np.ndarray | None = Non
     return PolicyMsg(k0=int(policy.k0), F=F, r=r, origin=origin, x_ref=x_ref)
 
 
-def affine_arrays(policy) -> tuple[np.ndarray, np.ndarray]:
+def affine_arrays(policy: Policy) -> tuple[np.ndarray, np.ndarray]:
     """``(F [M, nu, nx], r [M, nu])`` of a policy in the form of eq. (10).
 
     A constant-gain policy (8) becomes one step, which the receiver holds
     beyond its horizon.
     """
-    F = np.asarray(policy.F, dtype=float)
+    F = np.asarray(policy.F, dtype=np.float64)  # type: ignore[attr-defined]  # affine: has F
     if F.ndim == 2:
         F = F[None]
     r = getattr(policy, "r", None)
@@ -112,7 +114,7 @@ def policy_from_wire(msg: PolicyMsg, u_min: np.ndarray, u_max: np.ndarray) -> Af
 
 
 def policy_from_msg(
-    msg,
+    msg: object,
     nx: int,
     nu: int,
     u_min: np.ndarray,

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -54,6 +55,11 @@ from evtele.wire import (
     ReceiptStatus,
     belief_digest,
 )
+
+if TYPE_CHECKING:
+    from evtele.policy_codec import PolicySelector
+    from evtele.security.plausibility import Plausibility
+    from evtele.wire import Codec
 
 __all__ = ["OperatorNode", "ControlDecision", "OperatorStep"]
 
@@ -106,7 +112,7 @@ class OperatorNode:
     def __init__(
         self,
         predictor: Estimator,
-        controller,
+        controller: Any,  # an evtele.control Controller (design, cost_of, last_result)
         trigger: ControlTrigger,
         belief0: Gaussian,
         *,
@@ -118,9 +124,9 @@ class OperatorNode:
         receipt_timeout: int = 50,
         segment_steps: int = 0,
         k_end: int | None = None,
-        limits=None,
-        policy_selector=None,
-        codec=None,
+        limits: Plausibility | None = None,
+        policy_selector: PolicySelector | None = None,
+        codec: Codec | None = None,
     ) -> None:
         self.limits = limits  # evtele.security.plausibility.Plausibility (issue 11)
         self.selector = policy_selector  # a PolicySelector; None: the full encoding
@@ -295,8 +301,12 @@ class OperatorNode:
             due = k
             total = 0
             for i, part in enumerate(parts):
-                raw = policy_msg(part, origin=k if segmented else None) if compact is None else None
-                msg = self.wire_image(raw if compact is None else compact[i])
+                raw = (
+                    policy_msg(part, origin=k if segmented else None)
+                    if compact is None
+                    else compact[i]
+                )
+                msg = self.wire_image(raw)
                 assert isinstance(msg, PolicyMsg)
                 size = self.encoded_size(msg) if self.encoded_size is not None else 0
                 nbytes += size
@@ -327,7 +337,15 @@ class OperatorNode:
             k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv, failed, encoding
         )
 
-    def _compact(self, k: int, x: np.ndarray, new, parts, k_end: int, J_full: float):
+    def _compact(
+        self,
+        k: int,
+        x: np.ndarray,
+        new: Policy,
+        parts: Sequence[AffinePolicy],
+        k_end: int,
+        J_full: float,
+    ) -> tuple[list[PolicyMsg], str, float]:
         """(decoded compact messages, their encodings, J of what the robot would run with them).
 
         Each part (segment) is encoded with its nominal states by the
@@ -344,7 +362,7 @@ class OperatorNode:
         chosen: list[PolicyMsg] = []
         names: list[str] = []
 
-        def run_with(decoded_parts) -> float:
+        def run_with(decoded_parts: Sequence[AffinePolicy]) -> float:
             if (
                 len(decoded_parts) == 1
                 and len(parts) == 1
@@ -363,18 +381,20 @@ class OperatorNode:
             x_ref = None if xs is None else xs[j : j + part.horizon]
             msg = policy_msg(part, origin=k if segmented else None, x_ref=x_ref)
 
-            def J_of(m, i=i) -> float:
-                dec = policy_from_wire(m, self.u_min, self.u_max)
+            def J_of(m: object, i: int = i) -> float:
+                dec = policy_from_wire(cast(PolicyMsg, m), self.u_min, self.u_max)
                 return run_with([*done, dec, *parts[i + 1 :]])
 
+            assert self.selector is not None  # _compact runs only with a selector
             sel = self.selector.select(msg, codec, J_of, J_full)
-            chosen.append(sel.msg)
+            sel_msg = cast(PolicyMsg, sel.msg)  # Selection.msg is the decoded PolicyMsg
+            chosen.append(sel_msg)
             names.append(sel.encoding)
-            done.append(policy_from_wire(sel.msg, self.u_min, self.u_max))
+            done.append(policy_from_wire(sel_msg, self.u_min, self.u_max))
         J = run_with(done)
         return chosen, ",".join(dict.fromkeys(names)), J
 
-    def _wire_size(self, part, k: int, new, origin: int | None = None) -> int:
+    def _wire_size(self, part: Policy, k: int, new: Policy, origin: int | None = None) -> int:
         """Bytes ``part`` of ``new`` takes on the wire in the encoding it will be sent in
         (``auto``: as ``knots16z``, its usual pick, for the lead estimate)."""
         assert self.encoded_size is not None
@@ -421,7 +441,8 @@ class OperatorNode:
             return k_valid, []
         if k_valid == k and not self.segment_steps:
             return k_valid, [new]  # type: ignore[list-item]
-        tail = _tail(new, k_valid) if k_valid > k else new
+        # as above: the controllers' policies are affine (F, r), which _tail relies on
+        tail = _tail(new, k_valid) if k_valid > k else new  # type: ignore[assignment]
         if not self.segment_steps:
             return k_valid, [tail]  # type: ignore[list-item]
         S = self.segment_steps

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -66,6 +66,11 @@ from evtele.wire import (
     ReceiptStatus,
     belief_digest,
 )
+
+if TYPE_CHECKING:
+    from evtele.control.policies import Policy
+    from evtele.control.safe import Watchdog
+    from evtele.security.plausibility import Plausibility
 
 __all__ = ["RobotNode", "ControlLaw", "SenseResult"]
 
@@ -104,8 +109,8 @@ class RobotNode:
         control_law: ControlLaw = "predicted",
         wire_image: Callable[[Message], Message] = identity_wire,
         retransmit_after: int = 1,
-        limits=None,
-        watchdog=None,
+        limits: Plausibility | None = None,
+        watchdog: Watchdog | None = None,
         safe_action: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if control_law not in ("predicted", "estimated"):
@@ -143,7 +148,7 @@ class RobotNode:
 
     # ------------------------------------------------------------ state
     @property
-    def policy(self):
+    def policy(self) -> Policy | None:
         """The newest policy segment on the robot (it may take effect only at its k0)."""
         last = self.timeline.last
         return None if last is None else last.policy

@@ -204,7 +204,14 @@ class PolicyTimeline:
 class TimelinePolicy(Policy):
     """What ``timeline`` runs from ``k_start`` on, as one policy (for J, eq. (17))."""
 
-    def __init__(self, timeline: PolicyTimeline, k_start: int, k_end: int, u_min, u_max) -> None:
+    def __init__(
+        self,
+        timeline: PolicyTimeline,
+        k_start: int,
+        k_end: int,
+        u_min: np.ndarray,
+        u_max: np.ndarray,
+    ) -> None:
         super().__init__(k_start, max(1, k_end - k_start), timeline.nu, u_min, u_max)
         self.timeline = timeline
 

@@ -516,7 +516,9 @@ class CanTransport(Transport):
                 ep._tx_stack.transmitting() or ep._rcpt_tx_stack.transmitting() for ep in endpoints
             )
             unread = any(
-                getattr(ep.bus, "queue", None) and ep.bus.queue.qsize() for ep in endpoints
+                # virtual buses only: BusABC declares no queue (the getattr guards it)
+                getattr(ep.bus, "queue", None) and ep.bus.queue.qsize()  # type: ignore[attr-defined]
+                for ep in endpoints
             )
             if (
                 not sending
