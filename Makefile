@@ -6,8 +6,11 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
+MUTATION_STAMP := $(VENV)/.installed-mutation
+# workers for `make mutation` (the machine is shared: keep it at 1 or 2)
+MUTATION_JOBS ?= 2
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test venv bench mutation clean
 
 $(PY):
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=/path/to/python3.11'"; exit 1; }
@@ -22,6 +25,10 @@ $(TEST_STAMP): pyproject.toml setup.py constraints.txt | $(PY)
 	$(PY) -m pip install --quiet -c constraints.txt -e ".[test]"
 	touch $(STAMP) $(TEST_STAMP)
 
+$(MUTATION_STAMP): pyproject.toml setup.py constraints.txt | $(PY)
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[test,mutation]"
+	touch $(STAMP) $(TEST_STAMP) $(MUTATION_STAMP)
+
 venv: $(TEST_STAMP)
 
 demo: $(STAMP)
@@ -30,9 +37,16 @@ demo: $(STAMP)
 test: $(TEST_STAMP)
 	$(PY) -m pytest -q
 
+# Mutation testing of the nodes, triggers, divergences, wire and transports (mutmut,
+# configured in pyproject.toml [tool.mutmut]); not part of `make test` nor CI.
+# A fresh run each time (mutants/ is rebuilt); the report lists every survivor.
+mutation: $(MUTATION_STAMP)
+	rm -rf mutants
+	OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 $(PY) tools/mutation_report.py --run --jobs $(MUTATION_JOBS)
+
 bench: $(TEST_STAMP)
 	$(PY) tools/bench_control.py
 	$(PY) tools/bench_episode.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .mypy_cache
+	rm -rf $(VENV) out mutants .pytest_cache .mypy_cache

@@ -5,12 +5,29 @@ Keep this file generic; fixtures that only one test module needs belong in that 
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from evtele.robot import RobotModel, load_robot
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``make mutation`` only: run the quickest tests first, so that a mutant is
+    killed by the cheapest test that can kill it (mutmut stops at the first failure and
+    passes the tests in no particular order). Durations come from mutmut's stats run."""
+    if not os.environ.get("MUTANT_UNDER_TEST"):
+        return
+    try:
+        durations = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
+    except (OSError, ValueError, KeyError):
+        return
+    items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
+
 
 #: Seed of the ``rng`` fixture. Fixed so that every failure reproduces.
 SEED = 20160711
