@@ -3,3 +3,161 @@
 Written against the mutants that `make mutation` found surviving (docs/MUTATION.md):
 each test pins what the code decides, not a property that holds by construction.
 """
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from evtele.divergence import MahalanobisDivergence, ReversedKLDivergence, kl_gaussian
+from evtele.errors import ConfigError, EvteleError
+from evtele.estimation.belief import Gaussian
+from evtele.transport.config import _bitrate_arg, guarantees_held, parse_bitrate
+from evtele.transport.segmentation import Reassembler
+from evtele.transport.timing import LinkModel, traffic_cost
+
+
+# ------------------------------------------------------------ divergences
+def test_a_non_pd_covariance_is_named_in_the_error():
+    """Which covariance broke the divergence: the prediction's for KL and Mahalanobis,
+    the estimate's for the reversed KL (its kernel takes them swapped)."""
+    good, bad = np.eye(2), -np.eye(2)
+    mu = np.zeros(2)
+    with pytest.raises(EvteleError, match=r"^covariance S2 \(the prediction\) is not"):
+        kl_gaussian(mu, good, mu, bad)
+    with pytest.raises(EvteleError, match=r"^covariance S2 \(the prediction\) is not"):
+        MahalanobisDivergence()(Gaussian(mu, good, 0), Gaussian(mu, bad, 0))
+    with pytest.raises(EvteleError, match=r"^covariance S1 \(the estimate\) is not"):
+        ReversedKLDivergence()(Gaussian(mu, bad, 0), Gaussian(mu, good, 0))
+
+
+def test_mahalanobis_is_the_distance_under_the_prediction_covariance():
+    d = MahalanobisDivergence()(
+        Gaussian(np.array([3.0, 4.0]), 9.0 * np.eye(2), 0),  # S1 plays no part
+        Gaussian(np.zeros(2), np.diag([1.0, 4.0]), 0),
+    )
+    assert d == pytest.approx(np.sqrt(3.0**2 / 1.0 + 4.0**2 / 4.0))
+
+
+# ------------------------------------------------------------ transport config
+@pytest.mark.parametrize(
+    "text,bits",
+    [
+        ("500000", 500_000),
+        ("500k", 500_000),
+        (" 500K ", 500_000),
+        ("2M", 2_000_000),
+        ("1.5M", 1_500_000),
+        ("125kbit/s", 125_000),
+        ("250kbps", 250_000),
+        ("1000bps", 1000),
+    ],
+)
+def test_bit_rates_parse_with_their_suffixes(text, bits):
+    assert parse_bitrate(text) == bits
+    assert type(parse_bitrate(text)) is int
+
+
+@pytest.mark.parametrize(
+    "text,problem",
+    [
+        ("fast", "is not a number"),
+        ("", "is not a number"),
+        ("k", "is not a number"),
+        ("0", "positive whole number"),
+        ("-1k", "positive whole number"),
+        ("0.5", "positive whole number"),
+        ("1.0005k", "positive whole number"),
+    ],
+)
+def test_bad_bit_rates_are_refused_with_the_reason(text, problem):
+    with pytest.raises(ConfigError, match=problem) as err:
+        parse_bitrate(text)
+    assert repr(text) in str(err.value)
+    with pytest.raises(argparse.ArgumentTypeError, match=problem):
+        _bitrate_arg(text)
+
+
+def test_the_bitrate_argument_is_the_parsed_number():
+    assert _bitrate_arg("1M") == 1_000_000
+
+
+_OK = {"fact1_ok": True, "fact2_ok": True}
+
+
+@pytest.mark.parametrize(
+    "summary,held",
+    [
+        (_OK, True),
+        ({**_OK, "fact1_ok": False}, False),
+        ({**_OK, "fact2_ok": False}, False),
+        ({**_OK, "predictors_agree": False}, False),
+        ({**_OK, "predictors_agree": True}, True),
+        # Fact 1 at the settled steps, where reported, replaces Fact 1 at every step
+        ({**_OK, "fact1_ok": False, "fact1_settled_ok": True}, True),
+        ({**_OK, "fact1_settled_ok": False}, False),
+        ({"fact1_ok": 1, "fact2_ok": 1}, True),
+    ],
+)
+def test_guarantees_held_needs_both_facts_and_agreeing_predictors(summary, held):
+    assert guarantees_held(summary) is held
+
+
+# ------------------------------------------------------------ segmentation, timing
+def test_the_reassembler_counts_each_broken_frame_under_its_reason():
+    r = Reassembler()
+    assert r.feed(b"") is None
+    assert r.feed(b"") is None
+    assert r.errors == {"isotp_bad_frame": 2}
+    assert not r.busy
+
+
+def test_traffic_cost_counts_messages_bytes_frames_and_bus_time():
+    m = LinkModel()
+    c8, c100, c3 = m.cost(8), m.cost(100), m.cost(3)
+    t = traffic_cost(m, [0, 8, 8, 100, -1], [3], 2.0)  # sizes <= 0: nothing sent
+    assert (t.messages_est, t.messages_ctrl) == (3, 1)
+    assert (t.payload_bytes_est, t.payload_bytes_ctrl) == (116, 3)
+    assert (t.frames_est, t.frames_ctrl) == (2 * c8.frames + c100.frames, c3.frames)
+    assert t.bus_time_est_s == pytest.approx(2 * c8.bus_time_s + c100.bus_time_s)
+    assert t.bus_time_ctrl_s == pytest.approx(c3.bus_time_s)
+    assert t.bus_load == pytest.approx((t.bus_time_est_s + t.bus_time_ctrl_s) / 2.0)
+    assert t.longest_message_s == c100.bus_time_s
+    empty = traffic_cost(m, [], [0], 1.0)
+    assert (empty.messages_est, empty.frames_ctrl, empty.longest_message_s) == (0, 0, 0.0)
+
+
+# ------------------------------------------------------------ the operator's compact policies
+def test_the_operator_sends_adopts_and_costs_the_compact_policy_it_chose():
+    """With a compact encoding (the default, auto) the operator sends the message its
+    selector chose, adopts that message's decoded policy, and J_new is the cost of the
+    decoded policy, not of the one it designed (eq. 17 compares what the robot runs)."""
+    from evtele.nodes.convert import policy_from_wire, policy_msg
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import build_setup
+    from evtele.sim.task import load_task
+    from evtele.wire import Codec, PolicyMsg
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+    assert task.policy_encoding == "auto"
+    op = build_setup(task.with_overrides(duration_s=1.0), 0).operator
+    x0 = np.array(op.p_check.mean)
+    st = op.step(0, (), decide=True)
+    dec = st.decision
+    assert dec is not None and dec.gamma and dec.bytes_sent > 0
+    assert dec.encoding not in ("", "full")
+    (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert op.encoded_size is not None and dec.bytes_sent == op.encoded_size(msg)
+    full = policy_msg(op.controller.last_result.policy)
+    assert len(Codec().encode(msg, 0)) < len(Codec().encode(full, 0))  # compact is smaller
+    held = op.timeline.segment_at(0).policy
+    sent = policy_from_wire(msg, op.u_min, op.u_max)
+    np.testing.assert_array_equal(held.F, sent.F)
+    np.testing.assert_array_equal(held.r, sent.r)
+    J_sent = float(op.controller.cost_of(sent, 0, x0))
+    assert dec.J_new == pytest.approx(J_sent, rel=1e-12)
+    assert dec.J_exec == pytest.approx(J_sent, rel=1e-12)
+    designed = op.controller.cost_of(op.controller.last_result.policy, 0, x0)
+    assert dec.J_new != designed  # the compact form is not the designed policy
