@@ -161,3 +161,76 @@ def test_the_operator_sends_adopts_and_costs_the_compact_policy_it_chose():
     assert dec.J_exec == pytest.approx(J_sent, rel=1e-12)
     designed = op.controller.cost_of(op.controller.last_result.policy, 0, x0)
     assert dec.J_new != designed  # the compact form is not the designed policy
+
+
+def test_the_reversed_kl_is_the_kl_with_the_beliefs_swapped():
+    p1 = Gaussian(np.array([0.3, -0.1]), np.array([[2.0, 0.3], [0.3, 0.5]]), 0)
+    p2 = Gaussian(np.array([-0.2, 0.4]), np.array([[1.0, -0.2], [-0.2, 0.8]]), 0)
+    want = kl_gaussian(p2.mean, p2.cov, p1.mean, p1.cov)
+    assert ReversedKLDivergence()(p1, p2) == pytest.approx(want, rel=1e-12)
+    assert want != pytest.approx(kl_gaussian(p1.mean, p1.cov, p2.mean, p2.cov), rel=1e-3)
+    # a closed form for one dimension: KL(N(a, s) || N(b, t))
+    a, s, b, t = 0.5, 2.0, -1.0, 0.5
+    closed = 0.5 * (s / t + (b - a) ** 2 / t - 1 - np.log(s / t))
+    got = ReversedKLDivergence()(
+        Gaussian(np.array([b]), np.array([[t]]), 0), Gaussian(np.array([a]), np.array([[s]]), 0)
+    )
+    assert got == pytest.approx(closed, rel=1e-12)
+
+
+# ------------------------------------------------------------ the transport and link flags
+def _flags(argv):
+    from evtele.transport.config import add_link_arguments, add_transport_arguments
+
+    parser = argparse.ArgumentParser()
+    add_transport_arguments(parser)
+    add_link_arguments(parser)
+    for action in parser._actions:
+        assert action.help and "XX" not in action.help  # every flag is explained
+    return parser.parse_args(argv)
+
+
+def test_transport_and_link_flags_default_to_the_task():
+    ns = _flags([])
+    assert (ns.transport, ns.can_fd, ns.bitrate, ns.data_bitrate) == (
+        "memory",
+        False,
+        500_000,
+        2_000_000,
+    )
+    assert (ns.can_interface, ns.can_channel, ns.float_format) == (None, None, "float32")
+    for flag in ("link", "latency", "jitter", "loss", "burst_length", "link_seed", "segment_steps"):
+        assert getattr(ns, flag) is None, flag
+
+
+def test_transport_and_link_flags_parse_to_their_types():
+    ns = _flags(
+        "--transport can --can-fd --bitrate 1M --data-bitrate 5M --can-interface socketcan "
+        "--can-channel vcan0 --float-format float64 --link timed --latency 0.002 --jitter 1e-3 "
+        "--loss 0.1 --burst-length 3 --link-seed 7 --segment-steps 20".split()
+    )
+    assert (ns.transport, ns.can_fd, ns.bitrate, ns.data_bitrate) == ("can", True, 10**6, 5 * 10**6)
+    assert (ns.can_interface, ns.can_channel, ns.float_format) == ("socketcan", "vcan0", "float64")
+    assert (ns.link, ns.latency, ns.jitter, ns.loss) == ("timed", 0.002, 1e-3, 0.1)
+    assert (ns.burst_length, ns.link_seed, ns.segment_steps) == (3.0, 7, 20)
+    for bad in (["--link", "lossy"], ["--can-interface", "pcan"], ["--float-format", "f16"]):
+        with pytest.raises(SystemExit):
+            _flags(bad)
+
+
+def test_link_flags_override_the_task_link_and_pick_the_model():
+    from evtele.transport.config import link_from_args
+    from evtele.transport.link import LinkSettings
+
+    base = LinkSettings(kind="timed", latency_s=0.01, seed=3)
+    assert link_from_args(_flags([]), base, "memory") is base
+    assert link_from_args(_flags([]), None, "memory") is None
+    got = link_from_args(_flags(["--loss", "0.2", "--link-seed", "5"]), base, "memory")
+    assert got == LinkSettings(kind="timed", latency_s=0.01, loss=0.2, seed=5)
+    # without a task link: a timing flag means the timed model, a seed alone does not
+    assert link_from_args(_flags(["--latency", "0.001"]), None, "memory").kind == "timed"
+    assert link_from_args(_flags(["--link-seed", "1"]), None, "memory").kind == "ideal"
+    assert link_from_args(_flags(["--segment-steps", "4"]), None, "memory").kind == "ideal"
+    assert link_from_args(_flags(["--link-seed", "1"]), None, "can").kind == "timed"
+    with pytest.raises(ConfigError, match=r"^--loss: "):
+        link_from_args(_flags(["--loss", "1.5"]), base, "memory")

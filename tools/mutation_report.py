@@ -59,7 +59,7 @@ def report(elapsed_s: float | None) -> int:
     if not by_module:
         print("no mutmut results in mutants/ (run `make mutation`)")
         return 1
-    cols = ["killed", "timeout", "survived", "no tests", "suspicious", "not checked"]
+    cols = ["killed", "timeout", "survived", "no tests", "suspicious", "skipped", "not checked"]
     print(f"{'module':32s} {'total':>6s} " + " ".join(f"{c:>11s}" for c in cols))
     total: Counter[str] = Counter()
     for module, c in sorted(by_module.items()):
@@ -71,8 +71,11 @@ def report(elapsed_s: float | None) -> int:
     n = sum(total.values())
     print(f"{'all':32s} {n:6d} " + " ".join(f"{total[k]:11d}" for k in cols))
     alive = total["survived"] + total["no tests"] + total["suspicious"]
-    share = 100 * alive / n
-    print(f"\nsurvivors (survived + no tests + suspicious): {alive} of {n} = {share:.1f} %")
+    checked = n - total["not checked"] - total["skipped"]
+    share = 100 * alive / max(checked, 1)
+    print(
+        f"\nsurvivors (survived, no tests, suspicious): {alive} of {checked} checked, {share:.1f} %"
+    )
     if total["not checked"]:
         print(f"not checked (run interrupted): {total['not checked']}")
     if elapsed_s is not None:
