@@ -234,3 +234,30 @@ def test_link_flags_override_the_task_link_and_pick_the_model():
     assert link_from_args(_flags(["--link-seed", "1"]), None, "can").kind == "timed"
     with pytest.raises(ConfigError, match=r"^--loss: "):
         link_from_args(_flags(["--loss", "1.5"]), base, "memory")
+
+
+# ------------------------------------------------------------ the robot's step 5-6
+def test_the_robot_acts_with_the_policy_it_took_and_propagates_with_that_input():
+    """act(k, inbox): takes the policy (and answers with a receipt), returns u_k of (19)
+    and propagates its estimator with that u_k and its predictor with pi~(k, x_check)."""
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import build_setup
+    from evtele.sim.task import load_task
+    from evtele.wire import MsgType, PolicyMsg, ReceiptMsg, ReceiptStatus
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+    rn = build_setup(task.with_overrides(duration_s=1.0), 0).robot
+    k = rn.p_check.k
+    F = np.zeros((3, 2, 4))
+    F[:, 1, 2] = 2.0  # u_1 = 2 * qdot_1 + r_1
+    r = np.tile([0.25, -0.5], (3, 1))
+    x_check = np.array(rn.p_check.mean)
+    hat0, check0 = rn.p_hat, rn.p_check
+    u, out = rn.act(k, [PolicyMsg(k0=k, F=F, r=r)])
+    want = np.array([0.25, -0.5 + 2.0 * x_check[2]])
+    np.testing.assert_allclose(u, want)
+    (rcpt,) = [m for m in out if isinstance(m, ReceiptMsg)]
+    assert (rcpt.acked, rcpt.status, rcpt.at) == (MsgType.POLICY, ReceiptStatus.ADOPTED, k)
+    assert rn.p_check.k == rn.p_hat.k == k + 1
+    np.testing.assert_allclose(rn.p_hat.mean, rn.estimator.predict(hat0, want).mean)
+    np.testing.assert_allclose(rn.p_check.mean, rn.predictor.predict(check0, want).mean)
