@@ -213,6 +213,21 @@ def choose_knots(series: np.ndarray, tol: float, nu: int, nx: int) -> np.ndarray
     mag = np.abs(series).max(axis=0)
     floor = 1e-9 * mag[:n_rel] + 1e-300
     u_floor = 1e-6 * mag[nF:n_rel].max(initial=0.0) + 1e-12
+    from evtele._codec_kernels import choose_knots_fast
+
+    fast = choose_knots_fast(series, tol, nu, nx, floor, u_floor)  # the same knots, compiled
+    if fast is not None:
+        return fast
+    return _choose_knots_reference(series, tol, nu, nx, floor, u_floor)
+
+
+def _choose_knots_reference(
+    series: np.ndarray, tol: float, nu: int, nx: int, floor: np.ndarray, u_floor: float
+) -> np.ndarray:
+    """:func:`choose_knots` in numpy (the definition the compiled kernel must match)."""
+    M = series.shape[0]
+    nF = nu * nx
+    n_rel = nF + nu
 
     def fits(a: int, b: int) -> bool:
         seg = series[a : b + 1]

@@ -16,7 +16,6 @@ gives ``(A, B)`` at an equilibrium; the policy is then
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from evtele.control.dynamics import DynamicsModel
 from evtele.errors import ConfigError, DimensionError, SolverError
@@ -53,6 +52,8 @@ def dare_gain(
     if not np.allclose(R, R.T) or np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
         raise ConfigError("R must be symmetric positive definite")
     try:
+        import scipy.linalg  # here: 0.17 s to import, and most tasks never solve a DARE
+
         P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as err:
         raise SolverError(

@@ -1,0 +1,143 @@
+"""Compiled knot choice for the compact policy encodings (numba, ``cache=True``).
+
+:func:`evtele.policy_codec.choose_knots` tries a segment ``[a, b]`` of a
+policy's nominal series some 400 times per policy and ``auto`` encodes each
+new policy with six tolerances: as numpy calls on segments of a few dozen
+rows, that was two thirds of the paper episode's loop. :func:`choose_knots_kernel`
+runs the same greedy search (doubling, then bisection) in one compiled call.
+
+The knots must be the ones the numpy reference picks, because they decide the
+bytes on the wire and the policy the robot runs. The interpolation error is
+computed with the reference's operations in its order (``(s_a + (s_b - s_a) w)
+- s_t``, ``w = t / (b - a)``), but a sum of products may round differently
+from numpy's reduction. So each comparison against a tolerance is decided only
+when it is clear by a margin (``1e-12`` relative, against a rounding
+difference of at most ``nx`` ulps); when one is not, the kernel says so and
+the caller runs the numpy reference for that policy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evtele._jit import njit
+
+__all__ = ["choose_knots_kernel", "FITS", "FAILS", "UNSURE"]
+
+FAILS, FITS, UNSURE = 0, 1, 2
+_MARGIN = 1e-12
+
+
+@njit(cache=True)
+def _fits(series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor):  # pragma: no cover - compiled
+    """FITS, FAILS or UNSURE for the segment ``[a, b]`` (the reference's ``fits``)."""
+    L = b - a + 1
+    denom = float(b - a)
+    unsure = False
+    # 1. every gain and nominal input within tol of its largest magnitude on the segment
+    for j in range(n_rel):
+        m = 0.0
+        for t in range(L):
+            v = abs(series[a + t, j])
+            if v > m:
+                m = v
+        ref = m if m > floor[j] else floor[j]
+        thr = tol * ref
+        s0 = series[a, j]
+        d = series[b, j] - s0
+        for t in range(L):
+            dw = d * (t / denom)
+            e = abs((s0 + dw) - series[a + t, j])
+            gap = e - thr
+            near = _MARGIN * (abs(s0) + abs(dw) + abs(series[a + t, j]) + thr)
+            if gap > near:
+                return FAILS
+            if not gap < -near:  # close to the tolerance, or not a number
+                unsure = True
+    if unsure:
+        return UNSURE
+    # 2. the nominal-state error, through the gains, within tol of the largest nominal input
+    for i in range(nu):
+        m = 0.0
+        for t in range(L):
+            v = abs(series[a + t, nF + i])
+            if v > m:
+                m = v
+        u_thr = tol * (m if m > u_floor else u_floor)
+        for t in range(L):
+            du = 0.0
+            bound = 0.0
+            for j in range(nx):
+                c = n_rel + j
+                s0 = series[a, c]
+                dw = (series[b, c] - s0) * (t / denom)
+                e = (s0 + dw) - series[a + t, c]
+                g = series[a + t, i * nx + j]
+                du += g * e
+                bound += abs(g) * (abs(e) + abs(s0) + abs(dw) + abs(series[a + t, c]))
+            gap = abs(du) - u_thr
+            near = _MARGIN * (bound + u_thr)
+            if gap > near:
+                return FAILS
+            if not gap < -near:
+                unsure = True
+    return UNSURE if unsure else FITS
+
+
+@njit(cache=True)
+def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: no cover
+    """Greedy knots of ``series [M, S]`` into ``knots [M]``; returns their number, or -1
+    if a comparison was too close to call (then use the numpy reference)."""
+    M = series.shape[0]
+    nF = nu * nx
+    n_rel = nF + nu
+    knots[0] = 0
+    n = 1
+    a = 0
+    while a < M - 1:
+        last = min(M - 1, a + 0xFFFF)
+        good = a + 1
+        step = 1
+        hi = -1
+        while good + step <= last:
+            r = _fits(series, a, good + step, tol, nF, n_rel, nu, nx, floor, u_floor)
+            if r == UNSURE:
+                return -1
+            if r == FAILS:
+                break
+            good += step
+            step *= 2
+        hi = min(good + step, last)
+        while good < hi:
+            mid = (good + hi + 1) // 2
+            r = _fits(series, a, mid, tol, nF, n_rel, nu, nx, floor, u_floor)
+            if r == UNSURE:
+                return -1
+            if r == FITS:
+                good = mid
+            else:
+                hi = mid - 1
+        knots[n] = good
+        n += 1
+        a = good
+    return n
+
+
+def choose_knots_fast(
+    series: np.ndarray, tol: float, nu: int, nx: int, floor: np.ndarray, u_floor: float
+) -> np.ndarray | None:
+    """The reference's knots, or None when the kernel could not decide (see module doc)."""
+    s = np.ascontiguousarray(series, dtype=np.float64)
+    if not np.isfinite(s).all():
+        return None
+    knots = np.empty(s.shape[0], dtype=np.int64)
+    n = choose_knots_kernel(
+        s,
+        float(tol),
+        int(nu),
+        int(nx),
+        np.ascontiguousarray(floor, dtype=np.float64),
+        float(u_floor),
+        knots,
+    )
+    return None if n < 0 else knots[:n].copy()
