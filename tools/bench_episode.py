@@ -14,6 +14,9 @@ Figures (best of ``--runs``, since load only ever adds time):
 - ``reference_s``: 200,000 calls of ``pinocchio.aba`` on the arm;
 - ``episode_to_reference_ratio`` = ``warm_episode_s / reference_s`` (target:
   a loop of 0.5 s where the reference takes 0.17 s, i.e. <= 2.94; goal 1.47);
+  the reference runs after each episode, and the same ratio in CPU seconds
+  (``episode_to_reference_cpu_ratio``, which the load moves far less; the
+  CPU episode includes its set-up, a few ms) is printed beside it;
 - the same start-up in CPU seconds, which load inflates far less than wall
   time: ``startup_overhead_cpu_s`` = a fresh ``evtele run``'s CPU minus its
   loop's CPU minus the bare import's CPU (each measured inside the child).
@@ -91,8 +94,8 @@ def _cpu_startup(py: str) -> tuple[float, float, float]:
     return d["total"], d["loop"], float(bare)
 
 
-def reference_s(repeats: int = 3) -> float:
-    """Best time of 200,000 ``pinocchio.aba`` calls on the two-link arm."""
+def reference_s(repeats: int = 3, clock=time.perf_counter) -> float:
+    """Best time of 200,000 ``pinocchio.aba`` calls on the two-link arm (by ``clock``)."""
     from evtele.robot import load_robot
 
     r = load_robot("two_link_arm")
@@ -100,10 +103,10 @@ def reference_s(repeats: int = 3) -> float:
     q, v, tau = np.array([0.3, 2.0]), np.array([0.1, -0.2]), np.array([0.5, 0.1])
     best = float("inf")
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = clock()
         for _ in range(REFERENCE_CALLS):
             pin.aba(m, d, q, v, tau)
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return best
 
 
@@ -138,19 +141,26 @@ def main() -> None:
 
     task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
     run_episode(task.with_overrides(duration_s=2.0), seed=999)  # warm-up
-    warm = []
+    warm, warm_cpu, refs, refs_cpu = [], [], [], []
     for seed in range(args.runs):
+        c = time.process_time()
         res = run_episode(task, seed=seed)
+        warm_cpu.append(time.process_time() - c)
         warm.append(res.summary["wall_time_s"])
-        print(f"warm episode seed {seed}: loop {warm[-1]:.3f} s")
-    ref = reference_s()
+        # the reference next to each episode, so that both see the same load
+        refs.append(reference_s(1))
+        refs_cpu.append(reference_s(1, time.process_time))
+        print(f"warm episode seed {seed}: loop {warm[-1]:.3f} s, {warm_cpu[-1]:.3f} CPU s")
+    ref = min(refs)
     ratio = min(warm) / ref
+    ratio_cpu = min(warm_cpu) / min(refs_cpu)
     print(
         f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s wall, "
         f"{cpu_overhead:.3f} CPU s "
         f"(target <= {TARGET_STARTUP_S}); warm loop {min(warm):.3f} s; reference "
         f"({REFERENCE_CALLS} aba calls) {ref:.3f} s; ratio {ratio:.2f} "
-        f"(target <= {TARGET_RATIO:.2f})"
+        f"(target <= {TARGET_RATIO:.2f}); in CPU s {min(warm_cpu):.3f} / {min(refs_cpu):.3f} "
+        f"= {ratio_cpu:.2f}"
     )
     out = {
         "cold_run_s": cold[i],
@@ -162,6 +172,9 @@ def main() -> None:
         "warm_episode_s": min(warm),
         "reference_s": ref,
         "episode_to_reference_ratio": ratio,
+        "warm_episode_cpu_s": min(warm_cpu),
+        "reference_cpu_s": min(refs_cpu),
+        "episode_to_reference_cpu_ratio": ratio_cpu,
         "target_startup_overhead_s": TARGET_STARTUP_S,
         "target_episode_to_reference_ratio": TARGET_RATIO,
         "runs": args.runs,
