@@ -18,8 +18,8 @@ module's docstring).
 from __future__ import annotations
 
 import numpy as np
-from evtele._jit import njit
 
+from evtele._jit import njit
 from evtele._linalg import cholesky_lower, euler_step_jacobians, forward_substitution
 
 # Return codes of backward_sweep.
