@@ -98,9 +98,13 @@ def main() -> None:
     out = []
     for name in names:
         folder = args.out / name
+        swept: set[str] = set()
+        for rec_path in sorted((folder / "episodes").glob("*.json"))[:1]:
+            swept = set(json.loads(rec_path.read_text())["key"].get("params", {}))
         for row in read_csv(folder / "aggregated.csv"):
-            params = [c for c in row if c not in FIXED and not c.endswith(("_mean", "_se"))]
-            params = [c for c in params if not c.startswith(("max_d", "fact"))]
+            # the swept keys are the columns that are also an episode key's params (the
+            # other columns are aggregates, whose set grows as the record does)
+            params = [c for c in row if c in swept and c not in FIXED]
             late, earlier = _late_pattern(folder, params, row)
             dr, dr_se = _paired(folder, params, row, base_rows, "R_est")
             dp, dp_se = _paired(folder, params, row, base_rows, "P_est")
