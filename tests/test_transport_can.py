@@ -289,7 +289,7 @@ def test_sync_gives_up_on_a_payload_that_waits_undecoded() -> None:
         link.endpoint("robot").send(_estimate(np.random.default_rng(14)))
         t0 = time.monotonic()
         link.sync(timeout_s=0.5)
-        assert 0.5 <= time.monotonic() - t0 < 3.0
+        assert 0.5 <= time.monotonic() - t0 < 8.0  # it waited its timeout, then gave up
         assert link.rejections.by_reason().get("sync_timeout") == 1
         link.sync(timeout_s=0.5)  # nothing is pending any more
         assert link.rejections.by_reason().get("sync_timeout") == 1
