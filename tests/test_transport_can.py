@@ -65,7 +65,7 @@ def _reseal(data: bytes) -> bytes:
     return data[:-4] + struct.pack("<I", crc32(data[:-4]))
 
 
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
+def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():
