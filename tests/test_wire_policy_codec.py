@@ -272,3 +272,87 @@ def test_the_full_encoding_through_the_registry_is_the_codecs_own_body() -> None
         body = make_encoding("full").encode_body(F, r, None, fmt)
         data = Codec(fmt).encode(PolicyMsg(3, F, r), 1)
         assert body == data[16:-4]
+
+
+# ------------------------------------------------ encoder bytes
+# sha256 (first 16 hex digits) and size of codec.encode(..., seq=1) for _pinned_policy(M, nu, nx),
+# written by the NumPy knot search before any compiled one: the bytes must not move.
+PINNED_BYTES = {
+    "600x2x4:knots32": (27456, "0e6e465f5baf488b"),
+    "600x2x4:knots32z": (20885, "9a228cf363f2996c"),
+    "600x2x4:knots16": (17572, "01f4620389fa642e"),
+    "600x2x4:knots16z": (14288, "f4bb3f2488588dc8"),
+    "600x2x4:knots8": (10950, "939f67a76ceaace1"),
+    "600x2x4:knots8z": (7633, "866de60ef258660f"),
+    "600x2x4:knots16z:0.3": (328, "8d1598a1d1fea1c5"),
+    "600x2x4:knots8z:0.03": (4290, "9d75de71bd07dda4"),
+    "600x2x4:knots16z:0.1": (1959, "faa3f3cbcf0f208a"),
+    "600x2x4:knots16z:0.03": (8187, "cf996b0578085210"),
+    "600x2x4:knots16z:0.01": (14288, "f4bb3f2488588dc8"),
+    "600x2x4:knots16z:0.003": (16381, "ae2f7e81cb5e6427"),
+    "600x2x4:knots32z:0.001": (24254, "594be8d91b8fe688"),
+    "300x6x12:knots32": (79662, "746afdfe0af2a886"),
+    "300x6x12:knots32z": (68083, "369741ed2772bda0"),
+    "300x6x12:knots16": (50142, "9eb965ab8e20102d"),
+    "300x6x12:knots16z": (31266, "1ef93e73f107eab1"),
+    "300x6x12:knots8": (30342, "e5001bebb55ff28a"),
+    "300x6x12:knots8z": (15024, "fa90b1497fa864fb"),
+    "300x6x12:knots16z:0.3": (4569, "a052c661a9c21500"),
+    "300x6x12:knots8z:0.03": (9806, "2e387a55bfeb3106"),
+    "300x6x12:knots16z:0.1": (12427, "11f4a7a60c715a23"),
+    "300x6x12:knots16z:0.03": (19564, "8c41d15f2c37476f"),
+    "300x6x12:knots16z:0.01": (31266, "1ef93e73f107eab1"),
+    "300x6x12:knots16z:0.003": (41300, "5f1a98899be84e57"),
+    "300x6x12:knots32z:0.001": (88196, "538c7a8713934d73"),
+    "200x7x14:knots32": (91320, "a0326087e8b6e049"),
+    "200x7x14:knots32z": (77375, "d1633c20ae206d6c"),
+    "200x7x14:knots16": (57286, "b4be38573b059ac7"),
+    "200x7x14:knots16z": (15776, "59f83091feb8dbb2"),
+    "200x7x14:knots8": (34557, "9e7bab65f0d21fc0"),
+    "200x7x14:knots8z": (12133, "581f3e183907e581"),
+    "200x7x14:knots16z:0.3": (9519, "b4fdaf8258f32efa"),
+    "200x7x14:knots8z:0.03": (10416, "2c93e47be005aed8"),
+    "200x7x14:knots16z:0.1": (11279, "c6f275deed5d66e8"),
+    "200x7x14:knots16z:0.03": (13837, "b1c68729cb6f670e"),
+    "200x7x14:knots16z:0.01": (15776, "59f83091feb8dbb2"),
+    "200x7x14:knots16z:0.003": (16258, "09eceeca84ce876e"),
+    "200x7x14:knots32z:0.001": (79933, "5a0ea3a95ca2b8ed"),
+}
+
+
+def _pinned_policy(M: int, nu: int, nx: int, noise: float):
+    F, r, x_ref, _ = _ilqg_like(M, nu, nx)
+    rng = np.random.default_rng(M)
+    F = F * (1 + noise * rng.standard_normal(F.shape).cumsum(axis=0) / np.sqrt(M))
+    r = r + 0.1 * noise * rng.standard_normal(r.shape).cumsum(axis=0) / np.sqrt(M)
+    return F, r, x_ref
+
+
+@pytest.mark.parametrize("shape", [(600, 2, 4, 0.01), (300, 6, 12, 1e-4), (200, 7, 14, 0.0)])
+def test_encoded_bytes_are_pinned(shape) -> None:
+    import hashlib
+
+    M, nu, nx, noise = shape
+    F, r, x_ref = _pinned_policy(M, nu, nx, noise)
+    names = [n for n in available_encodings() if n != "full"] + list(AUTO_LADDER)
+    got, want = {}, {}
+    for n in names:
+        data = Codec().encode(PolicyMsg(0, F, r, encoding=n, x_ref=x_ref), 1)
+        key = f"{M}x{nu}x{nx}:{n}"
+        got[key] = (len(data), hashlib.sha256(data).hexdigest()[:16])
+        want[key] = PINNED_BYTES[key]
+    assert got == want
+
+
+def test_knot_fit_limits_are_inclusive() -> None:
+    from evtele.policy_codec import _choose_knots_reference, choose_knots
+
+    # nu = nx = 1, series (F, u_bar, x_bar): a miss of exactly tol x the magnitude still fits
+    gain_peak = np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    state_peak = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    for series in (gain_peak, state_peak):
+        assert choose_knots(series, 1.0, 1, 1).tolist() == [0, 2]
+        assert choose_knots(series, 0.999, 1, 1).tolist() == [0, 1, 2]
+        floor = 1e-9 * np.abs(series[:, :2]).max(axis=0) + 1e-300
+        u_floor = 1e-6 * np.abs(series[:, 1]).max() + 1e-12
+        assert _choose_knots_reference(series, 1.0, 1, 1, floor, u_floor).tolist() == [0, 2]

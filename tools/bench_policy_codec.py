@@ -9,7 +9,10 @@ message bytes, its modelled bus time on classic CAN (500 kbit/s for the arm,
 1 Mbit/s for the 6- and 7-joint arms, acks included), dJ/J = (J_decoded -
 J_full) / J_full at (0, x0) with J the closed-loop nominal cost the control
 trigger uses, and the median encode and decode times in microseconds (in the
-same run, so ratios to ``full`` hold on a noisy machine). The last line is one
+same run, so ratios to ``full`` hold on a noisy machine). For each knots
+encoding it also times the encode with the NumPy knot search
+(``_choose_knots_reference``, the code before the compiled search), reports
+the ratio and checks that both give the same bytes. The last line is one
 JSON object.
 
     python tools/bench_policy_codec.py                  # all three scenarios
@@ -77,6 +80,7 @@ def bench(scenario: str, repeats: int) -> list[dict]:
     names = available_encodings() + [n for n in AUTO_LADDER if ":" in n] + ["auto"]
     rows = []
     for name in names:
+        ref_us, same_bytes = None, None
         if name == "auto":
             sel = PolicySelector("auto", task.policy_tolerance)
             clear_knot_cache()
@@ -96,6 +100,9 @@ def bench(scenario: str, repeats: int) -> list[dict]:
 
             enc_us = _median_us(cold, repeats)
             label = enc.name
+            if name != "full":  # the NumPy knot search (before numba), in the same run
+                ref_us, ref_data = _reference_encode(codec, fresh, repeats)
+                same_bytes = ref_data == data
         dec_us = _median_us(lambda data=data: codec.decode(data), repeats)
         decoded = codec.decode(data)
         assert isinstance(decoded, PolicyMsg)
@@ -112,11 +119,42 @@ def bench(scenario: str, repeats: int) -> list[dict]:
                 "bitrate": bitrate,
                 "dJ_over_J": (J(decoded) - J_full) / abs(J_full),
                 "encode_us": enc_us,
+                "encode_ref_us": ref_us,
+                "same_bytes_as_ref": same_bytes,
                 "decode_us": dec_us,
             }
         )
     rows += _naive_rows(scenario, msg, J, J_full, link, bitrate)
     return rows
+
+
+def _reference_encode(codec: Codec, msg: PolicyMsg, repeats: int) -> tuple[float, bytes]:
+    """Cold encode time (us) and bytes with the NumPy reference as the knot search."""
+    import evtele.policy_codec as pc
+
+    fast = pc.choose_knots
+
+    def reference(series, tol, nu, nx):
+        nF, n_rel = nu * nx, nu * nx + nu
+        mag = np.abs(series).max(axis=0)
+        floor = 1e-9 * mag[:n_rel] + 1e-300
+        u_floor = 1e-6 * mag[nF:n_rel].max(initial=0.0) + 1e-12
+        return pc._choose_knots_reference(series, tol, nu, nx, floor, u_floor)
+
+    pc.choose_knots = reference  # type: ignore[assignment]
+    try:
+
+        def cold() -> None:
+            clear_knot_cache()
+            codec.encode(msg, 0)
+
+        us = _median_us(cold, max(1, min(repeats, 3)))
+        clear_knot_cache()
+        data = codec.encode(msg, 0)
+    finally:
+        pc.choose_knots = fast  # type: ignore[assignment]
+        clear_knot_cache()
+    return us, data
 
 
 def _naive_rows(scenario, msg: PolicyMsg, J, J_full: float, link: LinkModel, bitrate: int):
@@ -145,6 +183,8 @@ def _naive_rows(scenario, msg: PolicyMsg, J, J_full: float, link: LinkModel, bit
                 "bitrate": bitrate,
                 "dJ_over_J": dJ,
                 "encode_us": None,
+                "encode_ref_us": None,
+                "same_bytes_as_ref": None,
                 "decode_us": None,
             }
         )
@@ -179,13 +219,21 @@ def main(argv: list[str] | None = None) -> int:
         r0 = rows[0]
         bus = f"classic CAN {r0['bitrate'] // 1000} kbit/s"
         print(f"\n{sc}: nx={r0['nx']} nu={r0['nu']} M={r0['M']}, {bus}")
-        head = ("encoding", "bytes", "bus ms", "dJ/J", "enc us", "dec us")
-        print("  {:<34} {:>8} {:>9} {:>10} {:>9} {:>8}".format(*head))
+        head = ("encoding", "bytes", "bus ms", "dJ/J", "enc us", "ref us", "ref/enc", "dec us")
+        print("  {:<34} {:>8} {:>9} {:>10} {:>9} {:>9} {:>7} {:>8}".format(*head))
         for r in rows:
+            ratio = "-"
+            if r["encode_ref_us"] is not None:
+                ratio = f"{r['encode_ref_us'] / r['encode_us']:.0f}x"
+                if not r["same_bytes_as_ref"]:
+                    ratio += "!"  # the compiled search changed the bytes
             print(
                 f"  {r['encoding']:<34} {r['bytes']:>8} {1e3 * r['bus_time_s']:>9.2f} "
-                f"{r['dJ_over_J']:>10.2e} {_us(r['encode_us']):>9} {_us(r['decode_us']):>8}"
+                f"{r['dJ_over_J']:>10.2e} {_us(r['encode_us']):>9} "
+                f"{_us(r['encode_ref_us']):>9} {ratio:>7} {_us(r['decode_us']):>8}"
             )
+        same = [r["same_bytes_as_ref"] for r in rows if r["same_bytes_as_ref"] is not None]
+        print(f"  bytes as the NumPy reference's: {sum(same)} of {len(same)} encodings")
         out += rows
     print(json.dumps({"rows": out}))
     return 0
