@@ -61,7 +61,7 @@ def _start_sweep(out: Path) -> subprocess.Popen:
         "--runs",
         "5",
         "--duration",
-        "1",
+        "3",  # long enough that the signals land before the sweep ends, even on a loaded machine
         "--jobs",
         "2",
         "--out",
