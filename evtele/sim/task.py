@@ -581,7 +581,21 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
       (the paper's arm has none), a robot under gravity with only a terminal
       cost and cheap torques has many wild local optima, and iLQG from a
       gravity-holding guess finds one with planned velocities of 100 rad/s;
-    - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's).
+    - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's);
+    - the robot applies the policy's feedback to its own estimate, law (20)
+      ``u_k = pi(k, x_hat_{k|k})``, not to the predicted state, law (19). Under
+      (19) the robot gets no feedback on its own deviation between two
+      estimates. On a robot with no restoring force (asr_twodof: no gravity
+      load, no damping) or an undamped pendulum (double_pendulum) a velocity
+      error then persists; the KL trigger (13) does not report it, because the
+      predictor's covariance, inherited from the last estimate (sent at the end
+      of the noise window, with its large velocity variance), grows as fast as
+      the drift, and only the log-det term of (13) grows, like log t. The
+      5-seed check (tools/validate_robots.py) then ended asr_twodof 12-25 % of
+      the start-goal distance away. With delta_est = 0 the two laws give the
+      same inputs bit for bit (the robot sends its estimate every step); the
+      shipped tasks, the paper's arm among them, keep their own ``[control]
+      law``.
     """
     robot = load_robot(robot_name)
     q0, qg = _default_start_goal(robot)
@@ -608,7 +622,7 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
         delta_ctrl=1e-6,
         divergence="kl",
         replan_period_s=0.5,
-        control_law="predicted",
+        control_law="estimated",
         solver={"max_iters": 20},
         source=f"default:{robot_name}",
     )
