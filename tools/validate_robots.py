@@ -28,6 +28,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -276,10 +277,17 @@ def main() -> int:
                 print_run(_job(j))
         else:
             ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(args.workers, ctx, initializer=_init_worker) as ex:
+            ex = ProcessPoolExecutor(args.workers, ctx, initializer=_init_worker)
+            # SIGTERM (kill PID) ends the workers too: they would go on writing records
+            signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+            try:
                 futs = [ex.submit(_job, j) for j in todo]
                 for f in as_completed(futs):
                     print_run(f.result())
+            finally:
+                for proc in list(getattr(ex, "_processes", {}).values()):
+                    proc.terminate()
+                ex.shutdown(wait=False, cancel_futures=True)
     wanted = {j[-1] for j in jobs}
     runs = [r for r in read_records(Path(args.out))]
     runs = [
