@@ -3,7 +3,9 @@
 The three tasks that failed before the robust controller (issue 13): the
 shipped Panda task (ProxSuite stopped at its iteration limit), xarm7's
 default task (the initial rollout diverged) and z1's (final errors of 15-560
-rad), at delta_est = 0 and at the default thresholds, one seed each.
+rad), at delta_est = 0 and at the default thresholds, one seed each; and
+asr_twodof at the default thresholds, which drifted off its goal under the
+control law (19) that default tasks used before.
 """
 
 from __future__ import annotations
@@ -29,13 +31,36 @@ def validate():
 
 
 @pytest.mark.parametrize(
-    "name,mode",
-    [("panda-reach", "periodic"), ("xarm7", "periodic"), ("z1", "periodic"), ("xarm7", "event")],
+    "name,mode,seed",
+    [
+        ("panda-reach", "periodic", 0),
+        ("xarm7", "periodic", 0),
+        ("z1", "periodic", 0),
+        ("xarm7", "event", 0),
+        # Under law (19) this seed ended 12 % of the distance away: the robot coasted at
+        # 0.08 rad/s and the KL trigger did not report it (see default_task)
+        ("asr_twodof", "event", 3),
+    ],
 )
-def test_robot_reaches_its_goal(validate, name: str, mode: str) -> None:
+def test_robot_reaches_its_goal(validate, name: str, mode: str, seed: int) -> None:
     task = validate.build_task(name, validate.shipped_tasks())
-    r = validate.run_one(task, mode, task.duration_s, 0, 0.10)
+    r = validate.run_one(task, mode, task.duration_s, seed, 0.10)
     assert r.error == ""
     assert r.ok, (r.pos_err, r.dist)
     assert r.replan_failed == 0
     assert r.vel_err < 0.5  # rad/s: at rest at the end, not passing through
+
+
+def test_default_task_laws_agree_when_periodic() -> None:
+    """Default tasks use law (20); at delta_est = 0 it gives law (19)'s episode bit for bit."""
+    import numpy as np
+
+    from evtele.sim.episode import run_episode
+    from evtele.sim.task import default_task
+
+    t = default_task("asr_twodof").with_overrides(delta_est=0.0, duration_s=0.5)
+    assert t.control_law == "estimated"
+    a = run_episode(t, 1).arrays
+    b = run_episode(t.with_overrides(control_law="predicted"), 1).arrays
+    for key in ("x_true", "x_hat", "x_check", "u"):
+        assert np.array_equal(a[key], b[key]), key
