@@ -256,9 +256,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7, help="interleaved repeats (>= 5)")
     ap.add_argument("--no-extras", action="store_true", help="only the three solver comparisons")
+    ap.add_argument(
+        "--problems", nargs="+", default=["ur5", "panda", "arm"], choices=["ur5", "panda", "arm"]
+    )
     args = ap.parse_args()
     numba.set_num_threads(1)
-    import crocoddyl
+    import crocoddyl  # noqa: F401  (loaded once, on one thread)
 
     out: dict[str, float | int] = {"omp_num_threads": 1, "numba_threads": numba.get_num_threads()}
     if not args.no_extras:
@@ -270,6 +273,20 @@ def main() -> None:
         )
 
     # ------------------------------------------------------------- ur5
+    if "ur5" in args.problems:
+        _ur5(args, out)
+    if "panda" in args.problems:
+        _panda(args, out)
+    if "arm" in args.problems:
+        _arm_and_extras(args, out)
+    print(
+        json.dumps({k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in out.items()})
+    )
+
+
+def _ur5(args, out) -> None:
+    import crocoddyl
+
     ur5 = load_robot("ur5")
     ur5.model.gravity = pin.Motion.Zero()
     xg5 = np.concatenate([np.array([1.5, -1.5, 1.5, 1.5, 1.5, 1.5]), np.zeros(6)])
@@ -280,7 +297,10 @@ def main() -> None:
         crocoddyl.SolverBoxFDDP, args.repeat, out,
     )  # fmt: skip
 
-    # ------------------------------------------------------------- panda
+
+def _panda(args, out) -> None:
+    import crocoddyl
+
     panda = load_robot("panda")
     panda.model.gravity = pin.Motion.Zero()
     q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
@@ -292,7 +312,10 @@ def main() -> None:
         np.concatenate([qg, np.zeros(7)]), True, crocoddyl.SolverBoxFDDP, args.repeat, out,
     )  # fmt: skip
 
-    # ------------------------------------------------------------- arm
+
+def _arm_and_extras(args, out) -> None:
+    import crocoddyl
+
     arm = load_robot("two_link_arm")
     T = 2000
     cost = paper_arm_cost(XG_ARM)
@@ -331,9 +354,6 @@ def main() -> None:
         t_ep, _ = _best(_episode_time, max(1, args.repeat // 2))
         out["episode_s"] = t_ep
         print(f"closed-loop paper episode (2000 steps, 20 warm replans, 2 J_pi each): {t_ep:.2f} s")
-    print(
-        json.dumps({k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in out.items()})
-    )
 
 
 if __name__ == "__main__":
