@@ -162,6 +162,9 @@ def plan(args, names: list[str], shipped: dict[str, Path]) -> list[tuple]:
                 for seed in range(args.seeds):
                     path = record_path(Path(args.out), task.name, mode, dur, seed)
                     dest.append((name, mode, dur, seed, args.tol, str(path)))
+    if args.seed_major:  # every task gets seed 0, then seed 1, ...: a cut-off run covers them all
+        jobs_short.sort(key=lambda j: j[3])
+        jobs_long.sort(key=lambda j: j[3])
     return jobs_short + jobs_long
 
 
@@ -262,6 +265,9 @@ def main() -> int:
         help="folder of the per-run records (runs/*.json); runs already recorded are skipped",
     )
     ap.add_argument("--rerun", action="store_true", help="run again runs already recorded")
+    ap.add_argument(
+        "--seed-major", action="store_true", help="run seed 0 of every task first, then seed 1..."
+    )
     ap.add_argument("--report", action="store_true", help="only write the table from the records")
     ap.add_argument("--md", help="write the Markdown table here (e.g. docs/ROBOTS.md)")
     args = ap.parse_args()
