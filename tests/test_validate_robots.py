@@ -5,7 +5,7 @@ shipped Panda task (ProxSuite stopped at its iteration limit), xarm7's
 default task (the initial rollout diverged) and z1's (final errors of 15-560
 rad), at delta_est = 0 and at the default thresholds, one seed each; and
 asr_twodof at the default thresholds, which drifted off its goal under the
-control law (19) that default tasks used before.
+control law (19) that its default task used before.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def validate():
         ("z1", "periodic", 0),
         ("xarm7", "event", 0),
         # Under law (19) this seed ended 12 % of the distance away: the robot coasted at
-        # 0.08 rad/s and the KL trigger did not report it (see default_task)
+        # 0.08 rad/s and the KL trigger did not report it; its default task now uses (20)
         ("asr_twodof", "event", 3),
     ],
 )
@@ -52,12 +52,14 @@ def test_robot_reaches_its_goal(validate, name: str, mode: str, seed: int) -> No
 
 
 def test_default_task_laws_agree_when_periodic() -> None:
-    """Default tasks use law (20); at delta_est = 0 it gives law (19)'s episode bit for bit."""
+    """asr_twodof's default task uses law (20) (no gravity load), Panda's (19); at
+    delta_est = 0 the two give the same episode bit for bit."""
     import numpy as np
 
     from evtele.sim.episode import run_episode
     from evtele.sim.task import default_task
 
+    assert default_task("panda").control_law == "predicted"
     t = default_task("asr_twodof").with_overrides(delta_est=0.0, duration_s=0.5)
     assert t.control_law == "estimated"
     a = run_episode(t, 1).arrays

@@ -582,20 +582,22 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
       cost and cheap torques has many wild local optima, and iLQG from a
       gravity-holding guess finds one with planned velocities of 100 rad/s;
     - thresholds delta_est = 10, delta_ctrl = 1e-6 (the paper's);
-    - the robot applies the policy's feedback to its own estimate, law (20)
-      ``u_k = pi(k, x_hat_{k|k})``, not to the predicted state, law (19). Under
-      (19) the robot gets no feedback on its own deviation between two
-      estimates. On a robot with no restoring force (asr_twodof: no gravity
-      load, no damping) or an undamped pendulum (double_pendulum) a velocity
-      error then persists; the KL trigger (13) does not report it, because the
-      predictor's covariance, inherited from the last estimate (sent at the end
-      of the noise window, with its large velocity variance), grows as fast as
-      the drift, and only the log-det term of (13) grows, like log t. The
-      5-seed check (tools/validate_robots.py) then ended asr_twodof 12-25 % of
-      the start-goal distance away. With delta_est = 0 the two laws give the
-      same inputs bit for bit (the robot sends its estimate every step); the
-      shipped tasks, the paper's arm among them, keep their own ``[control]
-      law``.
+    - a robot that gravity does not load (it moves in the horizontal plane:
+      zero gravity torque at the start and the goal, e.g. asr_twodof) applies
+      the policy's feedback to its own estimate, law (20)
+      ``u_k = pi(k, x_hat_{k|k})``; the others the predicted state, law (19),
+      as the shipped tasks do. Under (19) the robot gets no feedback on its own
+      deviation between two estimates; with no restoring force (no gravity,
+      no damping) a velocity error then persists, and the KL trigger (13) does
+      not report it: the predictor's covariance, inherited from the last
+      estimate (sent at the end of the noise window, with its large velocity
+      variance), grows as fast as the drift, and only the log-det term of (13)
+      grows, like log t. asr_twodof then ended 12-25 % of the start-goal
+      distance away (3 of 10 runs of the 5-seed check at 3 s and 10 s). Law
+      (20) is not the default for all robots: on Baxter and panda_collision
+      the policy's feedback on the robot's own estimate drives the estimate
+      away from the predictor within a few steps (Fact 1 fails in a 0.3 s run).
+      With delta_est = 0 the two laws give the same inputs bit for bit.
     """
     robot = load_robot(robot_name)
     q0, qg = _default_start_goal(robot)
@@ -622,7 +624,7 @@ def default_task(robot_name: str, **overrides: Any) -> Task:
         delta_ctrl=1e-6,
         divergence="kl",
         replan_period_s=0.5,
-        control_law="estimated",
+        control_law="estimated" if _unloaded(robot, q0, qg) else "predicted",
         solver={"max_iters": 20},
         source=f"default:{robot_name}",
     )
@@ -652,6 +654,11 @@ def _default_start_goal(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     farther = np.where(b - q0 >= q0 - a, b, a)
     qg = np.where(up <= b, up, np.where(down >= a, down, farther))
     return q0, qg
+
+
+def _unloaded(robot: RobotModel, *qs: np.ndarray) -> bool:
+    """Gravity exerts no torque at any of ``qs`` (a robot in the horizontal plane)."""
+    return all(float(np.max(np.abs(robot.gravity_torque(q)), initial=0.0)) < 1e-9 for q in qs)
 
 
 def _gravity_load(robot: RobotModel, q: np.ndarray) -> float:
