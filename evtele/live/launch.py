@@ -69,8 +69,10 @@ class _Child:
         try:
             self.proc.stdin.write(f"{unix_s!r}\n")
             self.proc.stdin.close()
-        except (BrokenPipeError, OSError):
-            pass  # it died; the launcher finds out when it waits for it
+        except (BrokenPipeError, OSError) as err:
+            # it died before its start time: the launcher reports its exit code when it waits
+            self._out.write(f"evtele live: could not start the {self.side} node: {err}\n")
+            self._out.flush()
 
     def stop(self, grace_s: float = 5.0) -> None:
         if self.proc.poll() is None:
