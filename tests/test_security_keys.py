@@ -116,3 +116,19 @@ def test_keys_never_show_in_repr_str_or_pickle(tmp_path: Path) -> None:
             pickle.dumps(obj)
     fp = key_id(master)
     assert len(fp) == 16 and fp not in hexkey
+
+
+def test_an_episode_without_keys_does_not_load_the_crypto_library() -> None:
+    """The nodes import the plausibility limits through ``evtele.security``; the MAC and the
+    KDF (``cryptography``) load only when a key is used."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, evtele.sim.episode, evtele.security as s;"
+        "assert 'cryptography' not in sys.modules, 'eager';"
+        "s.Plausibility; assert 'cryptography' not in sys.modules, 'plausibility';"
+        "s.load_key_file; assert 'cryptography' in sys.modules, 'lazy'"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
