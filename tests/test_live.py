@@ -199,3 +199,41 @@ def test_socketcan_live_transport():
     finally:
         r.close()
         o.close()
+
+
+def _sizes(folder: Path, side: str, kind: str) -> set[int]:
+    """The wire sizes of the ``kind`` messages that ``side`` sent."""
+    _, meta = read_side_log(folder / side, side)
+    return {int(n) for (k, *_), _, n in meta["messages"]["sent"] if k == kind}
+
+
+def test_an_authenticated_live_episode_keeps_each_sides_freshness_in_its_own_process(
+    tmp_path, live_episode
+):
+    """With ``[security] key_file`` each node authenticates with its own side of the key:
+    both processes run at once, each holding (and locking) only its freshness file, and
+    every message on the bus carries the MAC and freshness trailer."""
+    from evtele.security.secoc import TRAILER_BYTES
+
+    key = tmp_path / "link.key"
+    assert cli_main(["keygen", str(key)]) == 0
+    text = TASK.read_text().replace("[security]\n", f'[security]\nkey_file = "{key}"\n', 1)
+    task_file = tmp_path / "reach.toml"
+    task_file.write_text(text)
+    out = tmp_path / "ep"
+    args = ["--task", str(task_file), "--duration", str(DURATION_S), "--seed", "0"]
+    assert cli_main(["live", *args, "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["fact1_settled_ok"] and s["predictors_agree"]
+    assert s["accepted_ctrl"] >= 1
+    # each side's counters were kept, in its own file
+    state = Path(str(key) + ".state")
+    assert (state / "robot.json").stat().st_size > 0
+    assert (state / "operator.json").stat().st_size > 0
+    # each side verified what the other sent: nothing was refused
+    for side in ("robot", "operator"):
+        _, meta = read_side_log(out / side, side)
+        assert meta["transport"]["rejected"] == 0, meta["transport"]["rejected_by_reason"]
+    # every receipt paid for its trailer (the unauthenticated episode's sizes + trailer)
+    plain = _sizes(live_episode[1], "robot", "receipt")
+    assert plain and _sizes(out, "robot", "receipt") == {n + TRAILER_BYTES for n in plain}

@@ -132,3 +132,33 @@ def test_an_episode_without_keys_does_not_load_the_crypto_library() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+def test_a_process_holds_only_the_sides_it_opened(tmp_path: Path) -> None:
+    """A live node opens (and locks) only its own side's freshness; a planning-only setup
+    opens none; asking for a side not held is a clear error, not a KeyError."""
+    from evtele.errors import ConfigError
+    from evtele.security.session import LinkSecurity
+
+    key = write_key_file(tmp_path / "k.key")
+    state = tmp_path / "state"
+    plan = LinkSecurity.from_key_file(key, state_dir=state, sides=())
+    assert plan.sides == () and not state.exists() and plan.overhead_bytes > 0
+    robot = LinkSecurity.from_key_file(key, state_dir=state, sides=("robot",))
+    operator = LinkSecurity.from_key_file(key, state_dir=state, sides=("operator",))
+    try:
+        assert robot.sides == ("robot",) and operator.sides == ("operator",)
+        with pytest.raises(ConfigError, match="holds robot .* not the operator side"):
+            robot.side("operator")
+        # what one process protects, the other verifies
+        inner = b"\x02\x01" + bytes(range(30))
+        secured = robot.side("robot").protect(inner, "estimate")
+        assert operator.side("operator").verify(secured, "estimate") == inner
+        # a side is locked while it is open
+        with pytest.raises(Exception, match="lock|in use|another"):
+            LinkSecurity.from_key_file(key, state_dir=state, sides=("robot",))
+    finally:
+        robot.close()
+        operator.close()
+    with pytest.raises(ConfigError, match="sides"):
+        LinkSecurity.from_key_file(key, state_dir=state, sides=("plant",))

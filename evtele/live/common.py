@@ -96,14 +96,44 @@ def node_setup(
     transport built here (which only gives the codec and the bus-time model)."""
     if watchdog_silence_s is not None:
         task = replace(task, security={**task.security, "watchdog_silence_s": watchdog_silence_s})
-    if task.security.get("key_file"):
-        raise ConfigError(
-            "live nodes do not authenticate yet (each process would need its own freshness "
-            "state); remove [security] key_file from the task"
-        )
+    # with [security] key_file the setup plans with the authenticated message sizes (and, on
+    # classic CAN, without acks) but opens no freshness state: node_transport() opens this
+    # process's own side
     return build_setup(
-        task, seed, transport="memory", transport_options=bus.transport_options(), link=link
+        task,
+        seed,
+        transport="memory",
+        transport_options=bus.transport_options(),
+        link=link,
+        security_sides=(),
     )
+
+
+def node_transport(task: Task, bus: BusOptions, side: str, log_path: Path | None = None):
+    """``side``'s transport on the live bus. With ``[security] key_file`` every message is
+    authenticated with this process's side of the key: its freshness file
+    (``<state_dir>/<side>.json``, default ``<key file>.state/``) is locked while the node
+    runs, so the other side's process, on this machine or another, keeps its own."""
+    tr = bus.transport(side, task.float_format, log_path)
+    key = task.security.get("key_file")
+    if key:
+        from evtele.security.session import LinkSecurity
+
+        try:
+            tr.set_security(LinkSecurity.from_key_file(key, sides=(side,)))
+        except BaseException:
+            tr.close()
+            raise
+    return tr
+
+
+def close_node_transport(tr: Any) -> None:
+    """Close ``tr`` and release its side's freshness state."""
+    try:
+        tr.close()
+    finally:
+        if tr.security is not None:
+            tr.security.close()
 
 
 def _key(msg: Message) -> tuple:

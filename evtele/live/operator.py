@@ -36,10 +36,12 @@ from evtele.live.common import (
     BusOptions,
     MessageBook,
     StopFlag,
+    close_node_transport,
     counters_json,
     events_json,
     live_link,
     node_setup,
+    node_transport,
     wait_for_start,
     write_side_log,
 )
@@ -198,7 +200,7 @@ def run_operator(
     worker = ReplanWorker(task, seed, bus, link, budget_steps)
     try:
         rt = realtime_priority(rt_priority, "operator")
-        tr = bus.transport("operator", task.float_format)
+        tr = node_transport(task, bus, "operator")
     except BaseException:
         worker.close()
         raise
@@ -304,7 +306,7 @@ def run_operator(
         tstats = tr.stats(episode_duration_s=k_done * ts)
     finally:
         worker.close()
-        tr.close()
+        close_node_transport(tr)
     dtypes: dict[str, Any] = {
         "ctrl_steps": np.int64,
         "sent_steps": np.int64,

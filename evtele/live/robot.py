@@ -24,10 +24,12 @@ from evtele.live.common import (
     BusOptions,
     MessageBook,
     StopFlag,
+    close_node_transport,
     counters_json,
     events_json,
     live_link,
     node_setup,
+    node_transport,
     wait_for_start,
     write_side_log,
 )
@@ -73,7 +75,7 @@ def run_robot(
     _warm_up(task, seed, bus, link)
     rn, K, ts = setup.robot, setup.n_steps, setup.ts_s
     driver = SimulatedRobot(setup.plant)
-    tr = bus.transport("robot", task.float_format, out / "can.log" if log_can else None)
+    tr = node_transport(task, bus, "robot", out / "can.log" if log_can else None)
     try:
         ep = tr.endpoint("robot")
         book = MessageBook(tr.wire_size)
@@ -154,7 +156,7 @@ def run_robot(
         time.sleep(0.05)  # let the last receipts leave before the bus closes
         tstats = tr.stats(episode_duration_s=k_done * ts)
     finally:
-        tr.close()
+        close_node_transport(tr)
     A.update(log.arrays("robot"))
     meta = {
         "side": "robot",

@@ -1,11 +1,14 @@
 """The security of one run: both sides' SecOC endpoints and their freshness state.
 
 A simulation runs the robot and the operator in one process, so one
-:class:`LinkSecurity` holds both sides' :class:`~evtele.security.secoc.SecOCEndpoint`
-(a real robot process would hold only its own). Their freshness lives in
-``<state_dir>/robot.json`` and ``<state_dir>/operator.json`` (default
-``state_dir``: ``<key file>.state/`` next to the key, mode 0700), so that a
-later run with the same key rejects what an earlier one sent.
+:class:`LinkSecurity` holds both sides' :class:`~evtele.security.secoc.SecOCEndpoint`;
+a live node (``evtele robot``, ``evtele operator``) holds only its own side
+(``sides=("robot",)``), and a setup that only plans with the authenticated message
+sizes holds none (``sides=()``). Each side's freshness lives in
+``<state_dir>/robot.json`` or ``<state_dir>/operator.json`` (default
+``state_dir``: ``<key file>.state/`` next to the key, mode 0700), locked while a
+side is open, so that a later run with the same key rejects what an earlier one
+sent and two processes can never share one side's counters.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from pathlib import Path
 
 from evtele.errors import ConfigError
 from evtele.security.keys import derive_keys, load_key_file
-from evtele.security.secoc import TRAILER_BYTES, FreshnessStore, SecOCEndpoint
+from evtele.security.secoc import SIDES, TRAILER_BYTES, FreshnessStore, SecOCEndpoint
 
 __all__ = ["LinkSecurity", "default_state_dir"]
 
@@ -26,19 +29,38 @@ def default_state_dir(key_file: str | Path) -> Path:
 
 
 class LinkSecurity:
-    """Both sides of an authenticated link. ``repr`` names the key file, never the key."""
+    """The sides of an authenticated link that this process holds (both in a
+    simulation, one in a live node). ``repr`` names the key file, never the key."""
 
     overhead_bytes = TRAILER_BYTES
 
-    def __init__(self, robot: SecOCEndpoint, operator: SecOCEndpoint, source: str = "") -> None:
-        self._sides = {"robot": robot, "operator": operator}
+    def __init__(
+        self,
+        robot: SecOCEndpoint | None,
+        operator: SecOCEndpoint | None,
+        source: str = "",
+    ) -> None:
+        self._sides = {
+            name: ep for name, ep in (("robot", robot), ("operator", operator)) if ep is not None
+        }
         self.source = source
 
     @classmethod
     def from_key_file(
-        cls, key_file: str | Path, *, state_dir: str | Path | None = None
+        cls,
+        key_file: str | Path,
+        *,
+        state_dir: str | Path | None = None,
+        sides: tuple[str, ...] = SIDES,
     ) -> LinkSecurity:
+        """The ``sides`` of the link keyed by ``key_file`` (each opens and locks its
+        freshness file in ``state_dir``; ``sides=()`` opens none)."""
+        bad = [s for s in sides if s not in SIDES]
+        if bad:
+            raise ConfigError(f"sides={bad!r}: use 'robot' and/or 'operator'")
         keys = derive_keys(load_key_file(key_file))
+        if not sides:
+            return cls(None, None, str(key_file))
         d = Path(state_dir) if state_dir is not None else default_state_dir(key_file)
         try:
             d.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -46,23 +68,32 @@ class LinkSecurity:
             raise ConfigError(
                 f"freshness state folder {str(d)!r} cannot be created ({err.strerror})"
             ) from err
-        stores = []
+        stores: dict[str, FreshnessStore] = {}
         try:
-            for side in ("robot", "operator"):
-                stores.append(FreshnessStore(d / f"{side}.json"))
+            for side in SIDES:
+                if side in sides:
+                    stores[side] = FreshnessStore(d / f"{side}.json")
         except Exception:
-            for s in stores:
+            for s in stores.values():
                 s.close()
             raise
         os.chmod(d, 0o700)
-        return cls(
-            SecOCEndpoint("robot", keys, stores[0]),
-            SecOCEndpoint("operator", keys, stores[1]),
-            str(key_file),
-        )
+        eps = {side: SecOCEndpoint(side, keys, st) for side, st in stores.items()}
+        return cls(eps.get("robot"), eps.get("operator"), str(key_file))
+
+    @property
+    def sides(self) -> tuple[str, ...]:
+        """The sides this process holds."""
+        return tuple(self._sides)
 
     def side(self, side: str) -> SecOCEndpoint:
-        return self._sides[side]
+        ep = self._sides.get(side)
+        if ep is None:
+            held = " and ".join(self._sides) or "no side"
+            raise ConfigError(
+                f"this process holds {held} of the link's security, not the {side} side"
+            )
+        return ep
 
     def close(self) -> None:
         for ep in self._sides.values():

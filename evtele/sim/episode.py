@@ -397,6 +397,7 @@ def build_setup(
     link: LinkSettings | None = None,
     key_file: str | Path | None = None,
     state_dir: str | Path | None = None,
+    security_sides: tuple[str, ...] = ("robot", "operator"),
 ) -> EpisodeSetup:
     """Assemble plant, nodes, controller, transport and link for ``task``.
 
@@ -405,7 +406,9 @@ def build_setup(
     (default: the task's ``[security] key_file``) authenticates every message
     (:mod:`evtele.security`); its freshness state lives in ``state_dir``
     (default ``<key_file>.state``). The setup's ``security`` must be closed
-    (:func:`run_episode` does).
+    (:func:`run_episode` does). ``security_sides``: the sides whose freshness
+    this setup opens (a live node's setup, which only plans with the
+    authenticated sizes, opens none).
     """
     from evtele.control import ILQGController, ILQGSettings, QuadraticCost
     from evtele.control.limits import position_limits, with_joint_limits
@@ -466,7 +469,7 @@ def build_setup(
     if key:
         from evtele.security.session import LinkSecurity
 
-        security = LinkSecurity.from_key_file(key, state_dir=state_dir)
+        security = LinkSecurity.from_key_file(key, state_dir=state_dir, sides=security_sides)
     try:
         tr = create_transport(transport, **opts)
     except Exception:
