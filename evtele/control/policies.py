@@ -29,7 +29,9 @@ same number on the robot and the operator side.
 
 from __future__ import annotations
 
+import weakref
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -269,6 +271,17 @@ def rollout_policy(
 def _rollout(
     policy: Policy, robot: DynamicsModel, k: int, x: np.ndarray, k_end: int
 ) -> tuple[np.ndarray, np.ndarray]:
+    x_a = _check_rollout_args(policy, robot, k, x, k_end)
+    td, n, xs, us, F, r, slow = _rows(policy, robot, k, k_end)
+    if slow:
+        return _rollout_slow(policy, robot, k, x_a, n, xs, us)
+    td.rollout(x_a, F, r, xs, us)
+    return xs, us
+
+
+def _check_rollout_args(
+    policy: Policy, robot: DynamicsModel, k: int, x: np.ndarray, k_end: int
+) -> np.ndarray:
     x_a = np.asarray(x, dtype=float)
     if x_a.shape != (robot.nx,):
         raise DimensionError(f"x has shape {x_a.shape}; the robot's state is ({robot.nx},)")
@@ -276,6 +289,13 @@ def _rollout(
         raise DimensionError(f"policy has nu={policy.nu} but the robot has nu={robot.nu}")
     if int(k_end) != k_end or k_end < k:
         raise DimensionError(f"k_end={k_end!r} must be a step >= k={k}")
+    return x_a
+
+
+def _rows(policy: Policy, robot: DynamicsModel, k: int, k_end: int):
+    """``(td, n, xs, us, F, r, slow)``: the scratch buffers with the policy's rows for
+    steps ``k .. k_end-1`` in ``F``, ``r``; ``slow`` if a policy box tighter than the
+    robot's needs the plain loop."""
     n = int(k_end) - int(k)
     td = trajectory_dynamics(robot)
     xs, us, F, r = td.scratch(n)
@@ -286,11 +306,10 @@ def _rollout(
             lo = np.maximum(policy.u_min, td.lohi[0])
             hi = np.minimum(policy.u_max, td.lohi[1])
             if np.any(lo != td.lohi[0]) or np.any(hi != td.lohi[1]):
-                return _rollout_slow(policy, robot, k, x_a, n, xs, us)
+                return td, n, xs, us, F, r, True
     else:
         policy.index(int(k))
-    td.rollout(x_a, F, r, xs, us)
-    return xs, us
+    return td, n, xs, us, F, r, False
 
 
 def _rollout_slow(
@@ -321,7 +340,47 @@ def policy_cost(
     cost only). Beyond the policy's horizon its last gain is held. Returns
     ``inf`` if the rollout diverges.
     """
-    xs, us = _rollout(policy, robot, k, x, k_end)
-    if not np.all(np.isfinite(xs[-1])):
-        return float("inf")
-    return cost.total(int(k), xs, us)
+    x_a = _check_rollout_args(policy, robot, k, x, k_end)
+    td, n, xs, us, F, r, slow = _rows(policy, robot, k, k_end)
+    if slow:
+        xs, us = _rollout_slow(policy, robot, k, x_a, n, xs, us)
+        return float("inf") if not np.all(np.isfinite(xs[-1])) else cost.total(int(k), xs, us)
+    memo = _COST_MEMO.setdefault(td, [])
+    for entry in memo:
+        if entry.matches(cost, k, k_end, x_a, F, r):
+            return entry.J
+    td.rollout(x_a, F, r, xs, us)
+    J = float("inf") if not np.all(np.isfinite(xs[-1])) else cost.total(int(k), xs, us)
+    memo.insert(0, _CostEntry(cost, int(k), int(k_end), x_a.copy(), F.copy(), r.copy(), J))
+    del memo[_COST_MEMO_SIZE:]
+    return J
+
+
+#: J_pi of the last few (policy rows, start, state) per rollout workspace. The
+#: operator evaluates the same policy from the same state more than once per
+#: decision (the chosen compact encoding, then the timeline that runs it); the
+#: rollout is deterministic, so a hit returns the very number a rollout would.
+_COST_MEMO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_COST_MEMO_SIZE = 4
+
+
+@dataclass(frozen=True, eq=False)
+class _CostEntry:
+    cost: object
+    k: int
+    k_end: int
+    x: np.ndarray
+    F: np.ndarray
+    r: np.ndarray
+    J: float
+
+    def matches(self, cost, k, k_end, x, F, r) -> bool:
+        return (
+            cost is self.cost
+            and k == self.k
+            and k_end == self.k_end
+            and F.shape == self.F.shape
+            and bool((x == self.x).all())
+            and bool((r == self.r).all())
+            and bool((F == self.F).all())
+        )
