@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import tempfile
 import threading
@@ -51,6 +52,7 @@ from evtele._linalg import euler_step, euler_step_jacobians, euler_step_with_jac
 from evtele.errors import DimensionError, RobotLoadError, UnsupportedRobotError
 
 __all__ = [
+    "JointFriction",
     "RobotModel",
     "load_robot",
     "available_robots",
@@ -96,6 +98,53 @@ _EE_FRAMES: dict[str, str] = {
 }
 
 
+@dataclass(frozen=True, eq=False)
+class JointFriction:
+    """Joint friction as a torque added to the applied one, ``[nv]`` per joint.
+
+    ``tau_f(v) = -viscous * v - coulomb * tanh(v / smoothing_velocity)``: viscous
+    (N m s/rad) plus Coulomb (N m), the Coulomb term smoothed near ``v = 0`` so that
+    the dynamics stay differentiable (its slope at rest is ``coulomb /
+    smoothing_velocity``). Pinocchio's ABA ignores a URDF's ``damping`` and
+    ``friction``, so this is where friction enters evtele's dynamics.
+    """
+
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    smoothing_velocity: float = 0.01
+
+    def __post_init__(self) -> None:
+        b = np.array(self.viscous, dtype=float)
+        c = np.array(self.coulomb, dtype=float)
+        if b.shape != c.shape or b.ndim != 1:
+            raise DimensionError(
+                f"friction: viscous {b.shape} and coulomb {c.shape} must be vectors of one size"
+            )
+        if not (np.all(np.isfinite(b)) and np.all(b >= 0) and np.all(np.isfinite(c))):
+            raise RobotLoadError("friction: viscous and coulomb must be finite and >= 0")
+        if np.any(c < 0):
+            raise RobotLoadError("friction: viscous and coulomb must be finite and >= 0")
+        vs = float(self.smoothing_velocity)
+        if not (vs > 0 and math.isfinite(vs)):
+            raise RobotLoadError(f"friction: smoothing_velocity={vs!r} must be > 0 (rad/s)")
+        b.setflags(write=False)
+        c.setflags(write=False)
+        object.__setattr__(self, "viscous", b)
+        object.__setattr__(self, "coulomb", c)
+        object.__setattr__(self, "smoothing_velocity", vs)
+
+    def torque(self, v: np.ndarray) -> np.ndarray:
+        """``tau_f(v) [nv]``."""
+        return -self.viscous * v - self.coulomb * np.tanh(v / self.smoothing_velocity)
+
+    def torque_and_slope(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(tau_f(v), d tau_f / dv)``, both ``[nv]`` (the Jacobian is diagonal)."""
+        th = np.tanh(v / self.smoothing_velocity)
+        tau = -self.viscous * v - self.coulomb * th
+        slope = -self.viscous - (self.coulomb / self.smoothing_velocity) * (1.0 - th * th)
+        return tau, slope
+
+
 @dataclass(eq=False)
 class RobotModel:
     """A fixed-base robot with vector-space configuration, discretised in time.
@@ -113,6 +162,7 @@ class RobotModel:
     ee_frame: str = ""
     u_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
     source: str = ""
+    friction: JointFriction | None = None  # None: no friction (Pinocchio's ABA alone)
     _local: threading.local = field(default_factory=threading.local, repr=False)
 
     def __post_init__(self) -> None:
@@ -143,6 +193,11 @@ class RobotModel:
             raise RobotLoadError(f"u_max={u_max.tolist()} must be positive (use inf for no limit)")
         u_max.setflags(write=False)
         self.u_max = u_max
+        if self.friction is not None and self.friction.viscous.shape != (self._nv,):
+            raise DimensionError(
+                f"friction has {self.friction.viscous.shape[0]} joints but robot "
+                f"{self.name!r} has nv={self._nv}; give one value per joint"
+            )
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -184,8 +239,10 @@ class RobotModel:
         ts_s: float | None = None,
         integrator: Integrator | None = None,
         u_max: np.ndarray | None = None,
+        friction: JointFriction | None | bool = False,
     ) -> RobotModel:
-        """A copy with other sampling time, integrator or torque limits."""
+        """A copy with other sampling time, integrator, torque limits or friction
+        (``friction=None``: none; the default ``False`` keeps this model's)."""
         return RobotModel(
             name=self.name,
             model=self.model,
@@ -196,6 +253,7 @@ class RobotModel:
             ee_frame=self.ee_frame,
             u_max=self.u_max if u_max is None else np.asarray(u_max, dtype=float),
             source=self.source,
+            friction=self.friction if friction is False else friction,  # type: ignore[arg-type]
         )
 
     def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -232,8 +290,11 @@ class RobotModel:
 
     # -------------------------------------------------------------- dynamics
     def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """Forward dynamics ``a = M(q)^-1 (tau - b(q, v))`` by ABA, ``[nv]``."""
-        return pin.aba(self.model, self.data, q, v, tau).copy()
+        """Forward dynamics ``a = M(q)^-1 (tau + tau_f(v) - b(q, v))`` by ABA, ``[nv]``."""
+        return pin.aba(self.model, self.data, q, v, self._with_friction(v, tau)).copy()
+
+    def _with_friction(self, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return u if self.friction is None else u + self.friction.torque(v)
 
     def _xdot_derivs(
         self, x: np.ndarray, u: np.ndarray
@@ -241,7 +302,12 @@ class RobotModel:
         """Continuous ``xdot = (v, a)`` and its Jacobians ``[nx, nx]``, ``[nx, nu]``."""
         nq = self.nq
         q, v = x[:nq], x[nq:]
-        da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u)
+        if self.friction is None:
+            da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u)
+        else:
+            tau_f, slope = self.friction.torque_and_slope(v)
+            da_dq, da_dv, da_du = pin.computeABADerivatives(self.model, self.data, q, v, u + tau_f)
+            da_dv = da_dv + da_du * slope  # d a / d v through tau_f: Minv diag(slope)
         a = self.data.ddq.copy()
         nx, nv = self.nx, self.nv
         A = np.zeros((nx, nx))
@@ -257,7 +323,7 @@ class RobotModel:
         nq, dt = self.nq, self.ts_s
         if self.integrator == "euler":
             q, v = x[:nq], x[nq:]
-            a = pin.aba(self.model, self.data, q, v, u)
+            a = pin.aba(self.model, self.data, q, v, self._with_friction(v, u))
             if nq == self.nv and x.dtype == np.float64:
                 x_next = np.empty(2 * nq)
                 euler_step(dt, q, v, a, x_next)  # compiled, the same arithmetic
@@ -272,8 +338,9 @@ class RobotModel:
 
     def _xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         nq = self.nq
-        a = pin.aba(self.model, self.data, x[:nq], x[nq:], u)
-        return np.concatenate([x[nq:], a])
+        v = x[nq:]
+        a = pin.aba(self.model, self.data, x[:nq], v, self._with_friction(v, u))
+        return np.concatenate([v, a])
 
     def step_derivatives(
         self, x: np.ndarray, u: np.ndarray
@@ -283,7 +350,12 @@ class RobotModel:
         if self.integrator == "euler":
             q, v = x[:nq], x[nq:]
             data = self.data
-            da_dq, da_dv, minv = pin.computeABADerivatives(self.model, data, q, v, u)
+            if self.friction is None:
+                da_dq, da_dv, minv = pin.computeABADerivatives(self.model, data, q, v, u)
+            else:
+                tau_f, slope = self.friction.torque_and_slope(v)
+                da_dq, da_dv, minv = pin.computeABADerivatives(self.model, data, q, v, u + tau_f)
+                da_dv = np.ascontiguousarray(da_dv + minv * slope)  # Minv diag(slope)
             nx = nq + nv
             x_next = np.empty(nx)
             Fx = np.empty((nx, nx))

@@ -35,6 +35,9 @@ ORDER = (
     "float_format",
     "replan",
     "noise_scale",
+    "friction_plant",
+    "friction_model",
+    "j_pi",
     "kl_reversed_x_measurement",
 )
 FIXED = {"delta_est", "delta_ctrl", "n_runs", "n_failed"}

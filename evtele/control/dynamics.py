@@ -62,6 +62,7 @@ def _is_fast_pin_euler(robot: Any) -> bool:
         getattr(robot, "integrator", None) == "euler"
         and isinstance(getattr(robot, "model", None), pin.Model)
         and getattr(robot, "nq", -1) == getattr(robot, "nv", -2)
+        and getattr(robot, "friction", None) is None  # friction: through step/step_derivatives
     )
 
 

@@ -58,6 +58,22 @@ class Gaussian:
     def n(self) -> int:
         return int(self.mean.shape[0])
 
+    def sigma_points(self) -> np.ndarray:
+        """``[2n, n]``: ``mean +- sqrt(n) L e_i`` with ``L L' = cov``, equal weights ``1/(2n)``.
+
+        The unscented transform without a centre point (kappa = 0): the points'
+        mean and covariance are exactly the belief's, so their mean of a function
+        is its expectation to second order.
+        """
+        n = self.n
+        try:
+            L = np.linalg.cholesky(self.cov)
+        except np.linalg.LinAlgError:  # semidefinite: the square root from eigh
+            w, V = np.linalg.eigh(self.cov)
+            L = V * np.sqrt(np.clip(w, 0.0, None))
+        S = np.sqrt(n) * L.T  # rows: the scaled columns of L
+        return np.concatenate([self.mean + S, self.mean - S])
+
     def with_step(self, k: int) -> Gaussian:
         return Gaussian(self.mean, self.cov, k)
 

@@ -130,6 +130,9 @@ class OperatorNode:
         codec: Codec | None = None,
     ) -> None:
         self.limits = limits  # evtele.security.plausibility.Plausibility (issue 11)
+        #: J_pi the control trigger compares: "nominal" (a rollout from the predicted
+        #: mean) or "sigma_points" (its expectation over the predicted belief)
+        self.j_pi = "nominal"
         self.selector = policy_selector  # a PolicySelector; None: the full encoding
         self.codec = codec  # the link's Codec, for compact encodings
         self.predictor = predictor
@@ -293,6 +296,15 @@ class OperatorNode:
         if self.selector is not None and not self.selector.is_full and parts:
             # encode before the trigger: (17) compares what the robot would run with what it runs
             compact, encoding, J_new = self._compact(k, x, new, parts, k_end, J_new)
+        if self.j_pi != "nominal":
+            # the trigger compares expectations of J_pi over the predicted belief
+            if compact is not None:
+                trial = self.timeline.copy()
+                for m in compact:
+                    trial.add(k, m.k0, m.k0, policy_from_wire(m, self.u_min, self.u_max))
+                candidate = self._executed(trial, k, k_end, new)
+            J_new = self._expected_cost(candidate, k)
+            J_old = None if old is None else self._expected_cost(old, k)
         gamma, d = self.trigger.decide(J_new, J_old)
         if gamma and not parts:
             gamma = False  # it could only take effect after the horizon
@@ -342,6 +354,12 @@ class OperatorNode:
         return ControlDecision(
             k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv, failed, encoding
         )
+
+    def _expected_cost(self, policy: Policy, k: int) -> float:
+        """``E[J_pi(k, x)]`` over ``x ~ p_check_k``: the mean over its 2 nx sigma points
+        (:meth:`Gaussian.sigma_points`), each a nominal rollout."""
+        pts = self.p_check.sigma_points()
+        return float(np.mean([float(self.controller.cost_of(policy, k, x)) for x in pts]))
 
     def _compact(
         self,

@@ -437,7 +437,8 @@ def build_setup(
     x_goal = np.asarray(task.x_goal, dtype=float)
     belief0 = Gaussian(x0, _diag(task.initial_std), 0)
     rng = np.random.default_rng(seed)
-    plant = Plant(robot.step, meas.h, x0, Q_true, R, rng)
+    # the true system may have friction the models do not (task [friction])
+    plant = Plant(task.plant_robot(robot).step, meas.h, x0, Q_true, R, rng)
     estimator = ExtendedKalmanFilter(robot, meas, Q_robot, R)
     predictor_r = ExtendedKalmanFilter(robot, None, Q_pred)
     predictor_o = ExtendedKalmanFilter(robot, None, Q_pred)
@@ -500,6 +501,7 @@ def build_setup(
         security_options=task.security,
         policy_selector=PolicySelector(task.policy_encoding, task.policy_tolerance),
     )
+    op.j_pi = task.j_pi
     return EpisodeSetup(
         plant=plant,
         robot=rn,
@@ -533,8 +535,24 @@ def build_setup(
             "float_format": task.float_format,
             "policy_encoding": task.policy_encoding,
             "policy_tolerance": task.policy_tolerance,
+            **_variant_meta(task),
         },
     )
+
+
+def _variant_meta(task: Task) -> dict[str, Any]:
+    """Summary keys of the options that are off by default (absent when off, so the
+    paper task's summary stays as it was)."""
+    meta: dict[str, Any] = {}
+    if task.j_pi != "nominal":
+        meta["j_pi"] = task.j_pi
+    fr = task.friction()
+    if fr is not None:
+        meta["friction_viscous"] = fr.viscous.tolist()
+        meta["friction_coulomb"] = fr.coulomb.tolist()
+        meta["friction_smoothing_velocity"] = fr.smoothing_velocity
+        meta["friction_in_model"] = task.friction_in_model
+    return meta
 
 
 def _default_link(task: Task, transport: str) -> LinkSettings:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from evtele.errors import ConfigError, EvteleError
-from evtele.robot import SHIPPED_ROBOTS_DIR, RobotModel, load_robot
+from evtele.robot import SHIPPED_ROBOTS_DIR, JointFriction, RobotModel, load_robot
 from evtele.transport.link import LinkSettings
 
 __all__ = [
@@ -84,6 +84,12 @@ class Task:
     security: dict = field(default_factory=dict, hash=False)  # [security] table, see SCHEMA
     policy_encoding: str = "auto"  # evtele.policy_codec.DEFAULT_POLICY_ENCODING
     policy_tolerance: float = 1e-4  # evtele.policy_codec.DEFAULT_POLICY_TOLERANCE
+    # [friction]: joint friction (evtele.robot.JointFriction); None: none
+    friction_viscous: tuple[float, ...] | None = None
+    friction_coulomb: tuple[float, ...] | None = None
+    friction_smoothing_velocity: float = 0.01
+    friction_in_model: bool = False  # False: the plant only; True: every model too
+    j_pi: str = "nominal"  # [control] j_pi: the control trigger's J_pi (J_PI_KINDS)
     source: str = ""
     description: str = ""
 
@@ -98,12 +104,32 @@ class Task:
         return max(1, int(round(self.replan_period_s / self.ts_s)))
 
     def load_robot(self) -> RobotModel:
-        return load_robot(
+        """The robot the estimator, the predictors and the controller use (with the
+        task's friction only if ``friction_in_model``)."""
+        robot = load_robot(
             self.robot,
             ts_s=self.ts_s,
             integrator=self.integrator,  # type: ignore[arg-type]
             u_max=None if self.u_max is None else np.asarray(self.u_max),
         )
+        return robot.with_options(friction=self.friction()) if self.friction_in_model else robot
+
+    def friction(self) -> JointFriction | None:
+        """The ``[friction]`` section as a :class:`~evtele.robot.JointFriction`, or None."""
+        if self.friction_viscous is None and self.friction_coulomb is None:
+            return None
+        n = len(self.friction_viscous or self.friction_coulomb or ())
+        zero = (0.0,) * n
+        return JointFriction(
+            np.asarray(self.friction_viscous or zero),
+            np.asarray(self.friction_coulomb or zero),
+            self.friction_smoothing_velocity,
+        )
+
+    def plant_robot(self, model: RobotModel) -> RobotModel:
+        """The true system's robot: ``model`` with the task's friction (if any)."""
+        fr = self.friction()
+        return model if fr is None or self.friction_in_model else model.with_options(friction=fr)
 
     def with_overrides(self, **kw: Any) -> Task:
         """A copy with some fields replaced (``None`` values are ignored), re-validated."""
@@ -144,7 +170,11 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "delta_ctrl": (True, "float"),
         "divergence": (False, "str"),
     },
-    "control": {"replan_period_s": (True, "float"), "law": (False, "str")},
+    "control": {
+        "replan_period_s": (True, "float"),
+        "law": (False, "str"),
+        "j_pi": (False, "str"),
+    },
     "solver": {
         "max_iters": (False, "int"),
         "tol_rel_cost": (False, "float"),
@@ -164,6 +194,13 @@ SCHEMA: dict[str, dict[str, tuple[bool, str]]] = {
         "burst_length": (False, "float"),
         "seed": (False, "int"),
         "segment_steps": (False, "int"),
+    },
+    # joint friction, a torque term Pinocchio's ABA does not have (evtele.robot.JointFriction)
+    "friction": {
+        "viscous": (False, "vec"),
+        "coulomb": (False, "vec"),
+        "smoothing_velocity": (False, "float"),
+        "in_model": (False, "bool"),
     },
     # issue 11: keys, plausibility limits, watchdog (evtele.security, evtele.control.safe)
     "security": {
@@ -186,6 +223,10 @@ _LINK_KEYS = {
 }
 #: [security] keys whose value must be a finite number > 0
 SECURITY_POSITIVE = ("max_gain", "max_offset", "watchdog_silence_s", "damping_time_s")
+#: [control] j_pi: "nominal", the deterministic rollout from the predicted mean (the
+#: default, eq. (9) certainty-equivalent); "sigma_points", the mean of J_pi over the
+#: 2 nx sigma points of the predicted belief (its expectation, exact to second order).
+J_PI_KINDS = ("nominal", "sigma_points")
 _WINDOW_KEYS = {"start_s": "float", "end_s": "float", "scale": "float", "robot_knows": "bool"}
 
 
@@ -340,6 +381,18 @@ def _validate_numbers(t: Task, src: str) -> None:
         raise _err(src, "wire.policy_encoding", str(err)) from None
     if not (math.isfinite(t.policy_tolerance) and t.policy_tolerance >= 0):
         raise _err(src, "wire.policy_tolerance", f"must be >= 0, got {t.policy_tolerance}")
+    for key, vec in (
+        ("friction.viscous", t.friction_viscous),
+        ("friction.coulomb", t.friction_coulomb),
+    ):
+        bad = [v for v in vec or () if not (v >= 0) or not math.isfinite(v)]
+        if bad:
+            raise _err(src, key, f"must be >= 0 and finite (N m s/rad, N m), got {bad[0]}")
+    vs = t.friction_smoothing_velocity
+    if not (vs > 0) or not math.isfinite(vs):
+        raise _err(src, "friction.smoothing_velocity", f"must be > 0 (rad/s), got {vs}")
+    if t.j_pi not in J_PI_KINDS:
+        raise _err(src, "control.j_pi", f"{t.j_pi!r} is unknown; use one of {list(J_PI_KINDS)}")
     from evtele.divergence import DIVERGENCES
 
     if t.divergence not in DIVERGENCES:
@@ -532,6 +585,19 @@ def load_task(path: str | Path, overrides: Mapping[str, Any] | None = None) -> T
         security=_security(v, p.parent),
         policy_encoding=v.get("wire.policy_encoding", "auto"),
         policy_tolerance=v.get("wire.policy_tolerance", 1e-4),
+        friction_viscous=(
+            _expand(src, "friction.viscous", v["friction.viscous"], nu)
+            if "friction.viscous" in v
+            else None
+        ),
+        friction_coulomb=(
+            _expand(src, "friction.coulomb", v["friction.coulomb"], nu)
+            if "friction.coulomb" in v
+            else None
+        ),
+        friction_smoothing_velocity=v.get("friction.smoothing_velocity", 0.01),
+        friction_in_model=v.get("friction.in_model", False),
+        j_pi=v.get("control.j_pi", "nominal"),
         source=src,
     )
     _validate_numbers(t, src)
