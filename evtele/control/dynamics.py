@@ -180,13 +180,17 @@ class TrajectoryDynamics:
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
         ddq = self._ddq
         if Fx is None or Fu is None:
-            aba, post = pin.aba, kern.euler_post
+            aba = pin.aba
+            post = _entry(kern.euler_post, 0, xs, us, F, r, lohi, dt, clip, ddq)
             for t in range(T):
                 aba(m, d, qv[t], vv[t], uv[t])
                 post(t, xs, us, F, r, lohi, dt, clip, ddq)
         else:
-            cad, post_jac = pin.computeABADerivatives, kern.euler_post_jac
+            cad = pin.computeABADerivatives
             dq, dv, minv = self._da_dq, self._da_dv, self._minv
+            post_jac = _entry(
+                kern.euler_post_jac, 0, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu
+            )
             for t in range(T):
                 cad(m, d, qv[t], vv[t], uv[t])
                 post_jac(t, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu)
@@ -291,11 +295,29 @@ class TrajectoryDynamics:
             return
         qv, vv, uv = self._views(xs, us)
         m, d, dt = self._model, self._data, self.dt
-        cad, jac = pin.computeABADerivatives, kern.euler_jacobians
+        cad = pin.computeABADerivatives
         dq, dv, minv = self._da_dq, self._da_dv, self._minv
+        jac = _entry(kern.euler_jacobians, 0, dt, dq, dv, minv, Fx, Fu)
         for t in range(T):
             cad(m, d, qv[t], vv[t], uv[t])
             jac(t, dt, dq, dv, minv, Fx, Fu)
+
+
+def _entry(kernel: Any, *args: Any) -> Any:
+    """The compiled entry point of numba dispatcher ``kernel`` for the exact types of
+    ``args``, else ``kernel`` itself.
+
+    A rollout calls its per-knot kernel thousands of times with arguments of the
+    same types; the entry point runs the same machine code without numba's
+    per-call resolution of the types (about a third of the call's cost here).
+    """
+    try:
+        from numba import typeof
+
+        cres = kernel.overloads.get(tuple(typeof(a) for a in args))
+    except Exception:  # noqa: BLE001 - any doubt: the dispatcher
+        return kernel
+    return kernel if cres is None else cres.entry_point
 
 
 _local = threading.local()

@@ -39,6 +39,11 @@ import numpy as np
 from evtele.control.dynamics import DynamicsModel, trajectory_dynamics
 from evtele.errors import DimensionError, EvteleError
 
+try:  # the ufunc np.clip ends in, without its wrappers (a fifth of its cost on [nu])
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip  # type: ignore[no-redef]
+
 if TYPE_CHECKING:
     from evtele.control.costs import Cost
 
@@ -125,7 +130,7 @@ class Policy(ABC):
         F, r = self.affine_terms(i)
         u = r.copy() if F is None else F @ np.asarray(x, dtype=float) + r
         if self._clip:
-            np.clip(u, self.u_min, self.u_max, out=u)
+            _clip(u, self.u_min, self.u_max, out=u)
         return u
 
     @abstractmethod
