@@ -49,3 +49,27 @@ def test_a_repeated_cost_is_the_rollouts_number_and_any_change_misses() -> None:
         assert got != J
     other = QuadraticCost(Q=np.zeros(4), R=np.ones(2), Qf=np.ones(4), x_ref=np.ones(4))
     assert policy_cost(p, robot, other, 0, x, 50) == _fresh(p, robot, other, 0, x, 50) != J
+
+
+def test_rollout_kernels_entry_point_only_for_the_exact_types() -> None:
+    from evtele.control import _kernels as kern
+    from evtele.control.dynamics import _entry
+
+    T = 4
+    xs, us = np.zeros((T + 1, 4)), np.zeros((T, 2))
+    F, r = 0.1 * np.ones((T, 2, 4)), 0.1 * np.ones((T, 2))
+    lohi = np.array([[-1.0, -1.0], [1.0, 1.0]])
+    ddq = np.array([0.5, -0.25])
+    args = (xs, us, F, r, lohi, 0.01, True, ddq)
+    kern.euler_post(0, *args)  # compiled (or loaded) for these types
+    fast = _entry(kern.euler_post, 0, *args)
+    assert fast is not kern.euler_post
+    xs2, us2 = xs.copy(), us.copy()
+    fast(1, *args)
+    kern.euler_post(1, xs2, us2, F, r, lohi, 0.01, True, ddq)
+    np.testing.assert_array_equal(xs, xs2)
+    np.testing.assert_array_equal(us, us2)
+    # another layout or dtype: numba's own dispatch, which converts or compiles
+    strided = np.zeros((T + 1, 8))[:, ::2]
+    assert _entry(kern.euler_post, 0, strided, *args[1:]) is kern.euler_post
+    assert _entry(kern.euler_post, 0, xs.astype(np.float32), *args[1:]) is kern.euler_post
