@@ -28,6 +28,7 @@ __all__ = [
     "euler_step",
     "euler_step_jacobians",
     "euler_step_with_jacobians",
+    "ekf_time_update",
     "symmetrize",
     "forward_substitution",
     "joseph_update_kernel",
@@ -242,3 +243,12 @@ def euler_step(dt, q, v, a, x_next) -> None:
         x_next[nv + i] = v[i] + a[i] * dt
     for i in range(nv):
         x_next[i] = q[i] + x_next[nv + i] * dt
+
+
+@njit(cache=True)
+def ekf_time_update(dt, q, v, ddq, da_dq, da_dv, minv, P, Q, x_next, Fx, Fu, P_next) -> None:
+    """The EKF's time update in one call: :func:`euler_step_with_jacobians` into
+    ``x_next``, ``Fx``, ``Fu``, then :func:`propagate_cov` ``P_next = Fx P Fx' + Q``
+    (the same operations as the two called one after the other)."""
+    euler_step_with_jacobians(dt, q, v, ddq, da_dq, da_dv, minv, x_next, Fx, Fu)
+    propagate_cov(Fx, P, Q, P_next)

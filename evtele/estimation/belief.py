@@ -54,6 +54,24 @@ class Gaussian:
         if type(self.k) is not int:
             setattr_(self, "k", int(self.k))
 
+    @classmethod
+    def trusted(cls, mean: np.ndarray, cov: np.ndarray, k: int) -> Gaussian:
+        """A belief from fresh arrays the caller gives up: ``mean [n]`` and an exactly
+        symmetric ``cov [n, n]``, both float64 and C-contiguous (no checks, no copies).
+
+        For the hot paths that compute such arrays; the result is the belief
+        ``Gaussian(mean, cov, k)`` would make (symmetrising an exactly symmetric
+        matrix returns its numbers).
+        """
+        g = object.__new__(cls)
+        mean.flags.writeable = False
+        cov.flags.writeable = False
+        setattr_ = object.__setattr__
+        setattr_(g, "mean", mean)
+        setattr_(g, "cov", cov)
+        setattr_(g, "k", int(k))
+        return g
+
     @property
     def n(self) -> int:
         return int(self.mean.shape[0])

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
-from evtele._linalg import propagate_cov
+from evtele._linalg import ekf_time_update, propagate_cov
 from evtele.errors import ConfigError
 from evtele.estimation.base import Estimator, joseph_update
+from evtele.estimation.belief import Gaussian
 from evtele.estimation.noise import NoiseSchedule, as_schedule
 from evtele.robot import Measurement, RobotModel
 
@@ -35,6 +37,51 @@ class ExtendedKalmanFilter(Estimator):
         self.R: NoiseSchedule | None = (
             None if measurement is None or R is None else as_schedule(R, measurement.ny)
         )
+        # the fused time update: Pinocchio's ABA is the whole model (no friction term)
+        self._fast = (
+            isinstance(robot, RobotModel)
+            and robot.integrator == "euler"
+            and robot.nq == robot.nv
+            and robot.friction is None
+        )
+        self._nq = int(robot.nq)
+        self._Fx = np.empty((robot.nx, robot.nx))
+        self._Fu = np.empty((robot.nx, robot.nu))
+
+    def predict(self, belief: Gaussian, u: np.ndarray) -> Gaussian:
+        """Time update ``p_{k|k} -> p_{k+1|k}``; for a Pinocchio robot with Euler steps,
+        one ABA-derivatives call and one compiled kernel (the same numbers as
+        :meth:`_predict`, which the other robots go through)."""
+        mean, cov = belief.mean, belief.cov
+        if self._fast and type(u) is np.ndarray and u.dtype == np.float64 and u.ndim == 1:
+            robot = self.robot
+            nq, n = self._nq, self.nx
+            data = robot.data
+            q, v = mean[:nq], mean[nq:]
+            da_dq, da_dv, minv = pin.computeABADerivatives(robot.model, data, q, v, u)
+            x_next = np.empty(n)
+            cov_new = np.empty((n, n))
+            Q = self.Q.cov(belief.k)
+            if not (Q.dtype == np.float64 and Q.flags.c_contiguous):
+                Q = np.ascontiguousarray(Q, dtype=float)
+            ekf_time_update(
+                robot.ts_s,
+                q,
+                v,
+                data.ddq,
+                da_dq,
+                da_dv,
+                minv,
+                cov,
+                Q,
+                x_next,
+                self._Fx,
+                self._Fu,
+                cov_new,
+            )
+            # cov_new is exactly symmetric (propagate_cov): the belief takes it as it is
+            return Gaussian.trusted(x_next, cov_new, belief.k + 1)
+        return super().predict(belief, u)
 
     def _predict(
         self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray, k: int

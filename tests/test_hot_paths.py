@@ -1,8 +1,9 @@
-"""The memo of ``policy_cost``: a hit is the number a rollout gives, any change is a miss."""
+"""Shortcuts of the hot paths (issue 15): each gives the numbers of the plain path, bit for bit."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from evtele.control import AffinePolicy, QuadraticCost, policy_cost
 from evtele.control import policies as pol
@@ -73,3 +74,27 @@ def test_rollout_kernels_entry_point_only_for_the_exact_types() -> None:
     strided = np.zeros((T + 1, 8))[:, ::2]
     assert _entry(kern.euler_post, 0, strided, *args[1:]) is kern.euler_post
     assert _entry(kern.euler_post, 0, xs.astype(np.float32), *args[1:]) is kern.euler_post
+
+
+@pytest.mark.parametrize("friction", [False, True])
+def test_the_ekfs_fused_time_update_is_the_generic_one_bit_for_bit(friction) -> None:
+    from evtele.estimation.base import Estimator
+    from evtele.estimation.belief import Gaussian
+    from evtele.estimation.ekf import ExtendedKalmanFilter
+    from evtele.estimation.noise import PiecewiseNoise
+    from evtele.robot import JointFriction
+
+    robot = load_robot("two_link_arm")
+    if friction:
+        robot = robot.with_options(friction=JointFriction(np.full(2, 0.01), np.full(2, 0.005)))
+    ekf = ExtendedKalmanFilter(robot, None, PiecewiseNoise(1e-6 * np.eye(4), [(3, 5, 50.0)]))
+    assert ekf._fast is not friction
+    rng = np.random.default_rng(5)
+    for k in range(8):
+        A = rng.standard_normal((4, 4))
+        b = Gaussian(rng.standard_normal(4), 1e-3 * (A @ A.T) + 1e-6 * np.eye(4), k)
+        u = 0.1 * rng.standard_normal(2)
+        fast, plain = ekf.predict(b, u), Estimator.predict(ekf, b, u)
+        assert fast.k == plain.k == k + 1
+        assert fast.same_as(plain)
+        assert not fast.mean.flags.writeable and not fast.cov.flags.writeable
