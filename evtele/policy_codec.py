@@ -264,16 +264,14 @@ class _KnotMemo:
     """The knots of the last series, per tolerance: ``auto`` encodes one policy many times."""
 
     def __init__(self) -> None:
-        self._digest = b""
+        self._series: np.ndarray | None = None
         self._knots: dict[float, np.ndarray] = {}
 
     def get(self, series: np.ndarray, tol: float, nu: int, nx: int) -> np.ndarray:
-        import hashlib
-
-        digest = hashlib.blake2b(series.tobytes(), digest_size=16).digest()
-        digest += bytes(str(series.shape), "ascii")
-        if digest != self._digest:
-            self._digest, self._knots = digest, {}
+        # a comparison of the numbers costs a tenth of hashing them (a NaN: a miss)
+        last = self._series
+        if last is None or last.shape != series.shape or not np.array_equal(last, series):
+            self._series, self._knots = series.copy(), {}
         if tol not in self._knots:
             self._knots[tol] = choose_knots(series, tol, nu, nx)
         return self._knots[tol]
