@@ -197,6 +197,18 @@ SUMMARY_KEYS: tuple[Field, ...] = (
     S("policy_encoding", "str", "-", "the task's policy encoding (auto, full, knots16z, ...)"),
     S("policy_tolerance", "float", "-", "relative J tolerance auto uses"),
     S("policy_encodings_sent", "dict", "message", "policies sent per encoding"),
+    S("j_pi", "str", "-", "the control trigger's J_pi, if not nominal ([control] j_pi)", "", False),
+    S("friction_viscous", "list", "N m s/rad", "joint viscous friction ([friction])", "", False),
+    S("friction_coulomb", "list", "N m", "joint Coulomb friction ([friction])", "", False),
+    S("friction_smoothing_velocity", "float", "rad/s", "Coulomb smoothing scale", "", False),
+    S(
+        "friction_in_model",
+        "bool",
+        "-",
+        "the models have the friction too (else the plant only)",
+        "",
+        False,
+    ),
     S(
         "policies_sent",
         "list",
