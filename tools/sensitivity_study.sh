@@ -29,16 +29,14 @@ sweep noise_scale --param noise.windows \
   --values '[{start_s = 6.0, end_s = 12.0, scale = 7.0710678, robot_knows = true}]'
 # joint friction (viscous N m s/rad, Coulomb N m, smoothed within 0.01 rad/s): in the
 # robot's plant only (the operator's and the estimator's models have none), then in all
-friction_plant() {
-  sweep friction_plant --param friction.viscous --values 0.001,0.01 \
-    --param friction.coulomb --values 0.0005,0.005
-}
-friction_model() {
-  sweep friction_model --param friction.viscous --values 0.01 \
-    --param friction.coulomb --values 0.005 --param friction.in_model --values true
-}
-friction_plant
-friction_model
+sweep friction_plant_small --param friction.viscous --values 0.0001 \
+  --param friction.coulomb --values 0.00005
+sweep friction_plant --param friction.viscous --values 0.001,0.01 \
+  --param friction.coulomb --values 0.0005,0.005
+sweep friction_model_small --param friction.viscous --values 0.001 \
+  --param friction.coulomb --values 0.0005 --param friction.in_model --values true
+sweep friction_model --param friction.viscous --values 0.01 \
+  --param friction.coulomb --values 0.005 --param friction.in_model --values true
 # J_pi of the control trigger as an expectation over the predicted belief (sigma points)
 sweep j_pi --param control.j_pi --values sigma_points
 # the two choices that move the numbers, together
