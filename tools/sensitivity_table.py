@@ -82,7 +82,9 @@ def _paired(folder: Path, params: list[str], row: dict, base_rows: list[dict], m
 
 
 def _same(stored, shown) -> bool:
-    if isinstance(stored, int | float) and not isinstance(stored, bool):
+    if isinstance(stored, bool):  # the CSV writes a bool as 1 or 0
+        return str(shown) in (("1", "True", "true") if stored else ("0", "False", "false"))
+    if isinstance(stored, int | float):
         try:
             return float(stored) == float(shown)
         except (TypeError, ValueError):
