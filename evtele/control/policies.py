@@ -218,6 +218,19 @@ class AffinePolicy(Policy):
     def affine_terms(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self.F[i], self.r[i]
 
+    def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
+        """:meth:`Policy.__call__` with its row lookup inlined (the nodes call it
+        several times per step); the same operations."""
+        i = int(k) - self.k0
+        if i < 0:
+            self.index(k)  # raises PolicyStepError
+        if i >= self.horizon:
+            i = self.horizon - 1
+        u = self.F[i] @ np.asarray(x, dtype=float) + self.r[i]
+        if self._clip:
+            _clip(u, self.u_min, self.u_max, out=u)
+        return u
+
     def affine_rows(self, k: int, n: int, nx: int, F_out: np.ndarray, r_out: np.ndarray) -> None:
         i0 = self.index(k)
         _fill_rows(self.F, i0, n, F_out)
