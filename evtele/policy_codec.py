@@ -532,20 +532,34 @@ class PolicySelector:
             return Selection(decoded, enc.name, None, 1)
         from evtele.wire import WireFormatError
 
-        previews = []
+        # Every preset is encoded for its size; with a codec that can (sized_preview),
+        # only the candidates whose J is evaluated are decoded, in order of size.
+        sized = getattr(codec, "sized_preview", None)
+        if sized is None:
+
+            def sized(m, e):
+                decoded = codec.preview(m, e)
+                return codec.encoded_size(decoded), lambda: decoded
+
+        candidates = []
         for enc in self.ladder:
             try:
-                previews.append((codec.preview(msg, enc), enc))
+                size, decode = sized(msg, enc)
             except WireFormatError:  # e.g. a value beyond float32: this preset cannot carry it
                 continue
+            candidates.append((size, decode, enc))
         full = FullEncoding()
-        previews.append((codec.preview(msg, full), full))
-        previews.sort(key=lambda p: codec.encoded_size(p[0]))
+        candidates.append((*sized(msg, full), full))
+        candidates.sort(key=lambda c: c[0])  # stable: equal sizes keep the ladder's order
         tried = 0
-        for decoded, enc in previews:
-            tried += 1
+        for _, decode, enc in candidates:
             if enc is full:  # the reference itself: never send a larger compact policy
-                return Selection(decoded, "full", None, tried)
+                return Selection(decode(), "full", None, tried + 1)
+            try:
+                decoded = decode()
+            except WireFormatError:  # not finite once decoded: this preset cannot carry it
+                continue
+            tried += 1
             J = float(cost(decoded))
             if abs(J - J_full) <= self.tolerance * abs(J_full):
                 return Selection(decoded, enc.name, J, tried)

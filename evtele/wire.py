@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Literal, TypeAlias
@@ -494,11 +495,12 @@ class Codec:
         enc = policy_codec.make_encoding(msg.encoding)
         return enc.wire_id, enc.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
 
-    def preview(self, msg: PolicyMsg, encoding) -> PolicyMsg:
+    def preview(self, msg: PolicyMsg, encoding, body: bytes | None = None) -> PolicyMsg:
         """``msg`` as a peer decodes it when written with ``encoding`` (a PolicyEncoding).
 
         A compact result keeps its body, so sending it puts exactly these
-        numbers on the robot.
+        numbers on the robot. ``body``: the compact body ``encoding`` already
+        wrote for ``msg`` (it is then not encoded again).
         """
         from evtele import policy_codec
 
@@ -507,10 +509,21 @@ class Codec:
             decoded = self.decode(self.encode(plain, 0))
             assert isinstance(decoded, PolicyMsg)
             return decoded
-        body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
+        if body is None:
+            body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
         F, r = policy_codec.decode_body(encoding.wire_id, body, msg.horizon, msg.nu, msg.nx)
         name = policy_codec.encoding_name(encoding.wire_id)
         return PolicyMsg(msg.k0, F, r, origin=msg.origin, encoding=name, body=body)
+
+    def sized_preview(self, msg: PolicyMsg, encoding) -> tuple[int, Callable[[], PolicyMsg]]:
+        """``(bytes of msg written with encoding, a function returning preview(msg, encoding))``:
+        the body is encoded now, decoded only if the function is called."""
+        if encoding.wire_id == 0:
+            size = self.encoded_size(PolicyMsg(msg.k0, msg.F, msg.r, msg.origin))
+            return size, lambda: self.preview(msg, encoding)
+        body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
+        head = _POLICY_HEADER_SIZE if msg.origin is None else _SEGMENT_HEADER_SIZE
+        return head + len(body) + CRC_SIZE, lambda: self.preview(msg, encoding, body=body)
 
     def encoded_size(self, msg: Message) -> int:
         """Bytes :meth:`encode` produces for ``msg`` (a fresh compact policy is encoded)."""

@@ -98,3 +98,61 @@ def test_the_ekfs_fused_time_update_is_the_generic_one_bit_for_bit(friction) -> 
         assert fast.k == plain.k == k + 1
         assert fast.same_as(plain)
         assert not fast.mean.flags.writeable and not fast.cov.flags.writeable
+
+
+def _smooth_policy_msg(M: int = 300, origin: int | None = None):
+    from evtele.wire import PolicyMsg
+
+    t = np.linspace(0.0, 1.0, M)[:, None]
+    F = np.stack([np.sin(3 * t + j) * (1 + i) for i in range(2) for j in range(4)], axis=2)
+    F = F.reshape(M, 2, 4) * 100.0
+    r = np.hstack([np.cos(2 * t), 0.5 * t]) * 10.0
+    x_ref = np.hstack([t, 1 - t, 0.1 * t, -0.1 * t])
+    return PolicyMsg(7, F, r, origin=origin, x_ref=x_ref)
+
+
+@pytest.mark.parametrize("origin", [None, 3])
+def test_sized_preview_is_the_previews_size_and_numbers(origin) -> None:
+    from evtele.policy_codec import AUTO_LADDER, FullEncoding, make_encoding
+    from evtele.wire import Codec
+
+    codec = Codec()
+    msg = _smooth_policy_msg(origin=origin)
+    for enc in [*(make_encoding(n) for n in AUTO_LADDER), FullEncoding()]:
+        size, decode = codec.sized_preview(msg, enc)
+        eager = codec.preview(msg, enc)
+        lazy = decode()
+        assert size == codec.encoded_size(eager), enc.name
+        np.testing.assert_array_equal(lazy.F, eager.F)
+        np.testing.assert_array_equal(lazy.r, eager.r)
+        assert lazy.body == eager.body and lazy.encoding == eager.encoding
+
+
+def test_auto_selects_the_same_with_lazy_and_eager_previews() -> None:
+    from evtele.policy_codec import PolicySelector
+    from evtele.wire import Codec
+
+    class Eager:  # a codec without sized_preview: every candidate decoded up front
+        def __init__(self) -> None:
+            self.inner = Codec()
+
+        def preview(self, msg, enc):
+            return self.inner.preview(msg, enc)
+
+        def encoded_size(self, msg) -> int:
+            return self.inner.encoded_size(msg)
+
+    msg = _smooth_policy_msg()
+    # a cost that tells the candidates apart: the distance of their gains to the full ones
+    for tol in (0.1, 0.3, 1.0, 3.0, 10.0, 100.0):  # from full to the smallest
+        picks = []
+        for codec in (Codec(), Eager()):
+            seen: list[str] = []
+
+            def cost(m, seen=seen) -> float:
+                seen.append(m.encoding)
+                return 1.0 + float(np.abs(m.F - msg.F).max())
+
+            sel = PolicySelector("auto", tol).select(msg, codec, cost, 1.0)
+            picks.append((sel.encoding, sel.J, sel.candidates, seen, sel.msg.body))
+        assert picks[0] == picks[1], tol
