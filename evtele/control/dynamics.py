@@ -314,7 +314,7 @@ def _entry(kernel: Any, *args: Any) -> Any:
     try:
         from numba import typeof
 
-        cres = kernel.overloads.get(tuple(typeof(a) for a in args))
+        cres = kernel.overloads.get(tuple(typeof(a) for a in args))  # type: ignore[no-untyped-call]
     except Exception:  # noqa: BLE001 - any doubt: the dispatcher
         return kernel
     return kernel if cres is None else cres.entry_point

@@ -36,11 +36,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from evtele.control.dynamics import DynamicsModel, trajectory_dynamics
+from evtele.control.dynamics import DynamicsModel, TrajectoryDynamics, trajectory_dynamics
 from evtele.errors import DimensionError, EvteleError
 
 try:  # the ufunc np.clip ends in, without its wrappers (a fifth of its cost on [nu])
-    from numpy._core.umath import clip as _clip
+    from numpy._core.umath import clip as _clip  # type: ignore[attr-defined]
 except ImportError:  # numpy < 2
     from numpy.core.umath import clip as _clip  # type: ignore[no-redef]
 
@@ -310,7 +310,9 @@ def _check_rollout_args(
     return x_a
 
 
-def _rows(policy: Policy, robot: DynamicsModel, k: int, k_end: int):
+def _rows(
+    policy: Policy, robot: DynamicsModel, k: int, k_end: int
+) -> tuple[TrajectoryDynamics, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
     """``(td, n, xs, us, F, r, slow)``: the scratch buffers with the policy's rows for
     steps ``k .. k_end-1`` in ``F``, ``r``; ``slow`` if a policy box tighter than the
     robot's needs the plain loop."""
@@ -392,7 +394,9 @@ class _CostEntry:
     r: np.ndarray
     J: float
 
-    def matches(self, cost, k, k_end, x, F, r) -> bool:
+    def matches(
+        self, cost: object, k: int, k_end: int, x: np.ndarray, F: np.ndarray, r: np.ndarray
+    ) -> bool:
         return (
             cost is self.cost
             and k == self.k

@@ -381,11 +381,11 @@ def _validate_numbers(t: Task, src: str) -> None:
         raise _err(src, "wire.policy_encoding", str(err)) from None
     if not (math.isfinite(t.policy_tolerance) and t.policy_tolerance >= 0):
         raise _err(src, "wire.policy_tolerance", f"must be >= 0, got {t.policy_tolerance}")
-    for key, vec in (
+    for key, fvec in (
         ("friction.viscous", t.friction_viscous),
         ("friction.coulomb", t.friction_coulomb),
     ):
-        bad = [v for v in vec or () if not (v >= 0) or not math.isfinite(v)]
+        bad = [v for v in fvec or () if not (v >= 0) or not math.isfinite(v)]
         if bad:
             raise _err(src, key, f"must be >= 0 and finite (N m s/rad, N m), got {bad[0]}")
     vs = t.friction_smoothing_velocity
