@@ -38,6 +38,12 @@ def _children(pid: int) -> list[int]:
     return kids + [g for c in kids for g in _children(c)]
 
 
+# 2 x RUNS episodes: enough that the sweep cannot finish between the first record and the
+# signal even when the machine is idle and the episodes are fast
+RUNS = 10
+N_EPISODES = 2 * RUNS
+
+
 def _alive(pid: int) -> bool:
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
@@ -59,7 +65,7 @@ def _start_sweep(out: Path) -> subprocess.Popen:
         "--values",
         "2,10",
         "--runs",
-        "5",
+        str(RUNS),
         "--duration",
         "3",  # long enough that the signals land before the sweep ends, even on a loaded machine
         "--jobs",
@@ -114,18 +120,18 @@ def test_a_killed_sweep_resumes_without_redoing_finished_episodes(tmp_path):
         time.sleep(0.1)
     assert not any(_alive(w) for w in workers), "orphaned workers still running"
     before = _records(out)
-    assert 1 <= len(before) < 10
+    assert 1 <= len(before) < N_EPISODES
     # 3. the rerun runs only the missing episodes and leaves the others untouched
     proc = _start_sweep(out)
     stdout, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert _skipped(err) == (10, len(before), 10 - len(before))
+    assert _skipped(err) == (N_EPISODES, len(before), N_EPISODES - len(before))
     after = _records(out)
-    assert len(after) == 10
+    assert len(after) == N_EPISODES
     assert {p: after[p] for p in before} == before
-    assert len(read_csv(out / "results.csv")) == 10
+    assert len(read_csv(out / "results.csv")) == N_EPISODES
     log = (out / "sweep.log").read_text().splitlines()
-    assert f"skipped={len(before)} ran={10 - len(before)} failed=0" in log[-1]
+    assert f"skipped={len(before)} ran={N_EPISODES - len(before)} failed=0" in log[-1]
 
 
 @pytest.fixture(scope="module")
