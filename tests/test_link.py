@@ -444,3 +444,171 @@ def test_run_exits_with_the_documented_code_when_a_guarantee_fails(monkeypatch, 
     code = main(["run", "--duration", "1", "--delta-est", "0.5"])
     assert code == GUARANTEE_VIOLATED_EXIT == 3
     assert "FACT VIOLATION" in capsys.readouterr().err
+
+
+# ------------------------------------------------- bounded desyncs (this round)
+def _op_node(receipt_timeout: int = 10, segment_steps: int = 5):
+    from evtele.estimation.belief import Gaussian
+    from evtele.nodes.operator_node import OperatorNode
+
+    b0 = Gaussian(np.zeros(4), np.eye(4))
+    return OperatorNode(
+        None,
+        None,
+        None,
+        b0,
+        u_min=-np.ones(2),
+        u_max=np.ones(2),
+        receipt_timeout=receipt_timeout,
+        segment_steps=segment_steps,
+    )
+
+
+def _resends(op, k_from: int, k_to: int) -> dict[int, list[int]]:
+    """k0 -> the steps at which the operator sent that segment again."""
+    steps: dict[int, list[int]] = {}
+    for k in range(k_from, k_to):
+        out: list = []
+        op._resend_due(k, out)
+        for m in out:
+            steps.setdefault(int(m.k0), []).append(k)
+    return steps
+
+
+def test_a_far_segment_backs_off_but_goes_again_before_its_first_step():
+    from evtele.nodes.operator_node import _SentSegment
+
+    op = _op_node(receipt_timeout=10)
+    far = _policy(200, 5, origin=0)
+    op._pending[(0, 200)] = _SentSegment(far, 0, 200, resend_at=20)
+    steps = _resends(op, 0, 230)[200]
+    assert steps[1] - steps[0] > 10  # far ahead: it backs off ...
+    assert any(190 <= s < 200 for s in steps)  # ... but never past k0 - receipt_timeout
+    later = [s for s in steps if s >= 190]
+    assert np.all(np.diff(later) == 10)  # then, in force or past, every receipt_timeout
+
+
+def test_a_past_segment_goes_again_every_timeout_and_before_far_ones():
+    from evtele.nodes.operator_node import _SentSegment
+
+    op = _op_node(receipt_timeout=10)
+    op._pending[(0, 0)] = _SentSegment(_policy(0, 5, origin=0), 0, 0, resend_at=20)
+    for i in range(9):  # more far-ahead segments due now than the operator resends per step
+        k0 = 500 + 5 * i
+        op._pending[(0, k0)] = _SentSegment(_policy(k0, 5, origin=0), 0, k0, resend_at=20)
+    steps = _resends(op, 20, 120)
+    assert steps[0][0] == 20  # it went at once, ahead of the far ones
+    assert np.all(np.diff(steps[0]) == 10)  # and every receipt_timeout, no backoff
+
+
+def test_a_past_segment_queues_ahead_of_far_segments_on_the_bus() -> None:
+    link = _timed()
+    far = [_policy(300 + 5 * i, 5, origin=0) for i in range(20)]
+    past = _policy(50, 5, origin=0)  # its steps are all past at step 100
+    link.submit("operator", [*far, past], 1.0)
+    link.collect("robot", 5.0)
+    dlv = link.log.delivered_s
+    assert dlv[len(far)] < min(dlv[: len(far)][1:])  # only the one under way goes first
+
+
+class _DropFirstSegmentLink(TimedLink):
+    """Timed and lossless, segments of 10 steps; the first copy of the first segment of the
+    first policy is lost."""
+
+    def __init__(self, transport, ts_s) -> None:
+        super().__init__(transport, ts_s, LinkSettings("timed", latency_s=0.02, segment_steps=10))
+        self.key: tuple[int, int] | None = None
+        self.copies = 0
+
+    def submit(self, side, msgs, t_s):
+        keep = []
+        for m in msgs:
+            if isinstance(m, PolicyMsg):
+                if self.key is None:
+                    self.key = (m.origin_step, m.k0)
+                if (m.origin_step, m.k0) == self.key:
+                    self.copies += 1
+                    if self.copies == 1:
+                        continue
+            keep.append(m)
+        super().submit(side, keep, t_s)
+
+
+def test_a_lost_first_segment_goes_again_in_time_to_take_effect_at_its_first_step():
+    task = _paper(duration_s=3.0, delta_est=0.5, delta_ctrl=0.0, replan_period_s=1.0)
+    setup = build_setup(task, 7, link=LinkSettings("timed", latency_s=0.02, segment_steps=10))
+    link = _DropFirstSegmentLink(setup.transport, task.ts_s)
+    setup.link = link
+    op, rn = setup.operator, setup.robot
+    assert op.retry_margin == 2 * op.receipt_timeout
+    res = run_closed_loop(setup)
+    assert link.copies >= 2  # lost once, sent again
+    seg = rn.timeline.find(*link.key)
+    assert seg is not None and seg.k_sw == seg.k0  # ... and there before its first step
+    assert rn.counters.late_policies == 0 and rn.counters.expired_policies == 0
+    assert res.summary["desync_events"] == 0 and res.summary["predictors_agree"]
+    # the first policy takes effect the retry margin after the link could deliver it
+    first = res.arrays["k_valid_ctrl"][0] - res.arrays["ctrl_steps"][0]
+    assert first >= op.retry_margin
+
+
+def _robot_node(**kw):
+    from evtele.estimation.belief import Gaussian
+    from evtele.nodes.robot_node import RobotNode
+
+    class _Quiet:  # an estimation trigger that never fires
+        def decide(self, p_hat, p_check):
+            return False, 0.0
+
+    class _Same:  # an estimator whose update keeps the belief
+        def update(self, b, y):
+            return b
+
+    b0 = Gaussian(np.zeros(4), np.eye(4))
+    return RobotNode(_Same(), None, _Quiet(), b0, u_min=-np.ones(2), u_max=np.ones(2), **kw)
+
+
+def test_on_a_desync_the_robot_repeats_its_refused_receipts_too():
+    from evtele.estimation.belief import Gaussian
+    from evtele.wire import ReceiptStatus
+
+    rn = _robot_node()
+    refused = ReceiptMsg(MsgType.POLICY, 10, 30, ReceiptStatus.REFUSED, 5)
+    old = ReceiptMsg(MsgType.POLICY, 2, 12, ReceiptStatus.REFUSED, 0)  # before the estimate
+    rn._receipts[(5, 10)], rn._receipts[(0, 2)] = refused, old
+    rn._unconfirmed[20] = Gaussian(np.zeros(4), np.eye(4), 20)
+    out: list = []
+    rn._on_estimate_receipt(20, ReceiptMsg(MsgType.ESTIMATE, 20, 20, ReceiptStatus.ADOPTED, 1), out)
+    assert rn.in_desync  # the digest 1 is not the robot's
+    assert refused in out and old not in out
+
+
+def test_in_a_desync_the_resync_estimate_is_repeated_until_acknowledged():
+    from evtele.estimation.belief import Gaussian
+
+    rn = _robot_node(retransmit_after=4)
+    rn._desync_since = 0
+    rn._unconfirmed[0] = Gaussian(np.zeros(4), np.eye(4), 0)
+    rn._newest_sent = 0
+    sent = [k for k in range(1, 14) if rn.sense(k, np.zeros(2)).gamma]
+    assert sent == [4, 8, 12]  # the trigger is quiet, yet the estimate goes again
+    rn._desync_since = None
+    rn._newest_sent = 12
+    assert not any(rn.sense(k, np.zeros(2)).gamma for k in range(13, 30))  # not otherwise
+
+
+def test_the_robot_closes_the_final_approach_on_its_own_estimate():
+    from evtele.control.policies import AffinePolicy
+    from evtele.estimation.belief import Gaussian
+
+    rn = _robot_node(estimated_from=50)
+    F = np.ones((100, 2, 4))
+    rn.timeline.add(0, 0, 0, AffinePolicy(0, F, np.zeros((100, 2)), None, None))
+    rn.p_hat = Gaussian(np.full(4, 0.1), np.eye(4), 49)  # p_pending stays at zero
+    assert np.all(rn.applied_input(49) == 0.0)  # law (19) on the pending copy
+    assert np.allclose(rn.applied_input(50), 0.4)  # law (20) on x_hat from step 50 on
+    task = _paper(duration_s=3.0)
+    K = int(round(task.duration_s / task.ts_s))
+    timed = build_setup(task, 0, link=LinkSettings("timed", latency_s=0.02))
+    assert timed.robot.estimated_from == K - 200  # the last 2 s on a timed link
+    assert build_setup(task, 0, link=LinkSettings("ideal")).robot.estimated_from is None

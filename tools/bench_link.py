@@ -47,6 +47,24 @@ def _run(task, seed, fd, **link):
     return res.summary
 
 
+def _run_job(job):
+    task, name, seed, fd = job
+    return name, seed, _run(task, seed, fd, **CONFIGS.get(name, {}))
+
+
+def _run_all(task, names, seeds, fd, jobs):
+    """{(name, seed): summary} for the lossless runs (name None) and each configuration."""
+    work = [(task, name, s, fd) for name in names for s in range(seeds)]
+    if jobs <= 1:
+        done = [_run_job(w) for w in work]
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(jobs) as pool:
+            done = pool.map(_run_job, work, chunksize=1)
+    return {(name, s): summary for name, s, summary in done}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
@@ -55,19 +73,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grid", help="also run the robustness grid in this folder (resumable)")
     ap.add_argument("--jobs", type=int, default=0, help="processes for --grid (0 = all cores)")
     ap.add_argument("--skip-configs", action="store_true", help="only the --grid")
+    ap.add_argument("--episode-jobs", type=int, default=1, help="processes for the episodes")
     args = ap.parse_args(argv)
     task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
     if args.duration:
         task = task.with_overrides(duration_s=args.duration)
     fd = not args.classic
     t0 = time.perf_counter()
-    base = {} if args.skip_configs else {s: _run(task, s, fd) for s in range(args.seeds)}
+    names = [] if args.skip_configs else [None, *CONFIGS]
+    runs = _run_all(task, names, args.seeds, fd, args.episode_jobs)
+    base = {s: runs[(None, s)] for s in range(args.seeds)} if names else {}
     out: dict[str, object] = {
         "seeds": args.seeds,
         "bus": "classic 500k" if args.classic else "FD 500k/2M",
     }
-    for name, link in ({} if args.skip_configs else CONFIGS).items():
-        rows = [_run(task, s, fd, **link) for s in range(args.seeds)]
+    for name in [] if args.skip_configs else CONFIGS:
+        rows = [runs[(name, s)] for s in range(args.seeds)]
         err = np.array([r["final_error"] for r in rows])
         err0 = np.array([base[s]["final_error"] for s in range(args.seeds)])
         cost = np.array([r["realized_cost"] for r in rows])
@@ -79,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             "desync_events": int(sum(r["desync_events"] for r in rows)),
             "desync_max_steps": int(max(r["desync_max_steps"] for r in rows)),
             "desync_unresolved": int(sum(r["desync_unresolved"] for r in rows)),
+            "desync_max_steps_per_seed": [int(r["desync_max_steps"]) for r in rows],
             "wrong_or_future_step_rejections": int(
                 sum(
                     r["rejected_by_node"]["operator"].get("future_step", 0)
@@ -98,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
             "final_error_ratio_of_means": float(err.mean() / err0.mean()),
             "final_error_ratio_median": float(np.median(err / np.maximum(err0, 1e-12))),
             "final_error_ratio_max": float(np.max(err / np.maximum(err0, 1e-12))),
+            "final_error_ratio_per_seed": [
+                round(float(x), 4) for x in err / np.maximum(err0, 1e-12)
+            ],
             "realized_cost_ratio_of_means": float(cost.mean() / cost0.mean()),
             "max_d_est_in_flight": float(max(r["max_d_est_in_flight"] for r in rows)),
         }

@@ -157,6 +157,9 @@ class OperatorNode:
         self._pending_min: int | None = None  # smallest k0 among them (None: recompute)
         self._history: dict[int, Gaussian] = {}  # p_check at each step since the estimate
         self.max_resends_per_step = 8
+        # segments: the steps a policy takes effect later than the link needs, so that its
+        # first segments can be sent again before they are needed (PROTOCOL.md section 17)
+        self.retry_margin = 2 * self.receipt_timeout if self.segment_steps else 0
 
     # ------------------------------------------------------------ state
     @property
@@ -329,7 +332,11 @@ class OperatorNode:
                 decoded = policy_from_wire(msg, self.u_min, self.u_max)
                 origin = msg.origin_step
                 self.timeline.add(origin, msg.k0, msg.k0, decoded)
-                sent = _SentSegment(msg, origin, msg.k0, max(due, msg.k0) + self.receipt_timeout)
+                # a segment's receipt is due receipt_timeout steps after the segment should
+                # have arrived (segments: that is long before k0, so a lost one has time to
+                # go again before it is needed); a whole policy waits until its k0
+                first_check = (due if segmented else max(due, msg.k0)) + self.receipt_timeout
+                sent = _SentSegment(msg, origin, msg.k0, first_check)
                 self._pending[(origin, msg.k0)] = sent
                 self._pending_min = None
                 lead_limit = self._lead_limit()
@@ -457,6 +464,10 @@ class OperatorNode:
                 for i in range(n_parts):
                     need = self.lead_steps(k, size * (i + 1)) - i * self.segment_steps
                     lead = max(lead, need)
+                # room for the first segments to go again before they are needed: a lost
+                # one would otherwise arrive after its last step (REFUSED), and the
+                # operator's record would be wrong until it hears so
+                lead += self.retry_margin
         k_valid = k + lead
         if new.horizon == 1:
             # a constant-gain policy (8) holds its one row for ever: one message
@@ -502,22 +513,30 @@ class OperatorNode:
         def past(p: _SentSegment) -> bool:
             return p.msg.horizon > 1 and p.k0 + p.msg.horizon <= k
 
+        # in this order: segments in force or about to be, then at most one whose steps are
+        # all past (its receipt settles the record, and a desync waits on it), then the
+        # segments further ahead
+        soon = k + self.receipt_timeout
         live = sorted((p for p in due if not past(p)), key=lambda p: p.k0)
-        chosen = live[: self.max_resends_per_step]
-        if len(chosen) < self.max_resends_per_step:
-            chosen += sorted((p for p in due if past(p)), key=lambda p: p.k0)[:1]
+        chosen = [p for p in live if p.k0 <= soon]
+        chosen += sorted((p for p in due if past(p)), key=lambda p: p.k0)[:1]
+        chosen += [p for p in live if p.k0 > soon]
+        chosen = chosen[: self.max_resends_per_step]
         for sent in chosen:
             if sent.held:  # its first time on the link
                 sent.held = False
-                sent.resend_at = sent.k0 + self.receipt_timeout
+                sent.resend_at = k + self.receipt_timeout
                 out.append(sent.msg)
                 continue
             sent.resends += 1
-            # a segment in force (or about to be) goes again every timeout; one further
-            # ahead, or in the past, backs off, so a dead link is not flooded
-            urgent = sent.k0 <= k + self.receipt_timeout and not past(sent)
+            # a segment in force (or about to be) goes again every timeout, and so does one
+            # whose steps are all past (the operator's record, and so its predictor, waits
+            # on its receipt); one further ahead backs off, so a dead link is not flooded
+            urgent = sent.k0 <= k + self.receipt_timeout or past(sent)
             backoff = 1 if urgent else min(8, 1 + sent.resends)
             sent.resend_at = k + self.receipt_timeout * backoff
+            if not urgent:  # the backoff never carries it into its own steps
+                sent.resend_at = min(sent.resend_at, max(k + 1, sent.k0 - self.receipt_timeout))
             self.counters.retransmissions += 1
             out.append(sent.msg)
 

@@ -112,6 +112,7 @@ class RobotNode:
         limits: Plausibility | None = None,
         watchdog: Watchdog | None = None,
         safe_action: Callable[[np.ndarray], np.ndarray] | None = None,
+        estimated_from: int | None = None,
     ) -> None:
         if control_law not in ("predicted", "estimated"):
             raise ConfigError(
@@ -129,6 +130,9 @@ class RobotNode:
         self.predictor = predictor
         self.trigger = trigger
         self.control_law = control_law
+        # from this step on, law (20) on x_hat_{k|k} whatever control_law says (a lossy link:
+        # the final approach closes the loop on the robot's own estimate, section 16)
+        self.estimated_from = estimated_from
         self.wire_image = wire_image
         self.retransmit_after = int(retransmit_after)
         self.u_min = np.asarray(u_min, dtype=float)
@@ -180,6 +184,10 @@ class RobotNode:
         if self._resync_due:
             gamma = True
             self._resync_due = False
+        elif self._desync_since is not None and self._unconfirmed and not gamma:
+            # the resync estimate is repeated until a receipt comes (PROTOCOL.md section 16)
+            waited = k - (self._newest_sent if self._newest_sent is not None else k)
+            gamma = waited >= self.retransmit_after
         retransmission = False
         if gamma:
             retransmission = bool(self._unconfirmed)
@@ -223,7 +231,10 @@ class RobotNode:
             self.watchdog_reason = self.watchdog.check(k, self.timeline.policy_at(k))
             if self.watchdog_reason is not None:
                 return self.safe_action(self.p_hat.mean)
-        if self.control_law == "estimated" and self.timeline.policy_at(k) is not None:
+        estimated = self.control_law == "estimated" or (
+            self.estimated_from is not None and k >= self.estimated_from
+        )
+        if estimated and self.timeline.policy_at(k) is not None:
             return self.timeline.input(k, self.p_hat.mean)
         return self.timeline.input(k, self.p_pending.mean)
 
@@ -350,6 +361,11 @@ class RobotNode:
         for seg in self.timeline.segments:
             if seg.k_sw >= msg.step and (seg.origin, seg.k0) in self._receipts:
                 out.append(self._receipts[(seg.origin, seg.k0)])
+        # ... and for every segment it refused since then (the operator's record may still
+        # have it in force)
+        for rc in self._receipts.values():
+            if rc.status == ReceiptStatus.REFUSED and rc.at >= msg.step:
+                out.append(rc)
 
     def close_events(self, k_end: int) -> None:
         """End an open desync at the end of the episode (it is then unresolved)."""

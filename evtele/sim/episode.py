@@ -75,6 +75,11 @@ __all__ = [
     "GUARANTEE_VIOLATED_EXIT",
 ]
 
+#: On a timed link, the robot closes the last this many seconds of the episode on its own
+#: estimate, law (20) (PROTOCOL.md section 17): a drift of its copy that no event corrects
+#: in time, or a replan that the trigger skipped, is not carried to the goal.
+FINAL_FEEDBACK_S = 2.0
+
 #: Exit code of ``evtele run`` when Fact 1 (at settled steps), Fact 2 or the
 #: agreement of the predictors was violated.
 GUARANTEE_VIOLATED_EXIT = 3
@@ -631,6 +636,7 @@ def make_nodes(
         limits=limits,
         watchdog=watchdog,
         safe_action=safe,
+        estimated_from=_estimated_from(link, getattr(controller, "k_end", None)),
     )
     op = OperatorNode(
         predictor_operator,
@@ -650,6 +656,14 @@ def make_nodes(
         codec=codec,
     )
     return rn, op
+
+
+def _estimated_from(link: Link, k_end: int | None) -> int | None:
+    """First step of the final approach on a timed link: from there on the robot runs law
+    (20) on its own estimate (PROTOCOL.md sections 16-17); ``None`` on the ideal link."""
+    if k_end is None or getattr(link, "settings", None) is None:
+        return None
+    return max(0, int(k_end) - int(round(FINAL_FEEDBACK_S / link.ts_s)))
 
 
 def segment_steps_for(link: Link, nx: int, nu: int, float_format: str) -> int:

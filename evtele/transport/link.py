@@ -383,11 +383,12 @@ class TimedLink(Link):
         priority = (0.0, self._n)  # first in, first out
         if isinstance(msg, PolicyMsg):
             # The operator's queue serves the steps the robot needs first: a segment sent
-            # again overtakes segments for later steps; one whose steps are all past goes last
-            # (it only settles the record).
+            # again overtakes segments for later steps. One whose steps are all past goes as
+            # if it were needed now, after the segment in force: the operator's record (and
+            # so its predictor) waits on its receipt.
             now = math.floor(t_s / self.ts_s + 1e-9)
             expired = msg.k0 + msg.horizon <= now
-            priority = ((1e12 if expired else 0.0) + msg.k0, self._n)
+            priority = ((now + 0.5) if expired else float(msg.k0), self._n)
         tr = _Transfer(row, side, msg, frames, t_s, total, priority)
         q = self._channels[(side, kind)].queue
         lo = 1 if q and q[0].i > 0 else 0  # a transfer under way is not interrupted
