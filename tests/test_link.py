@@ -379,7 +379,9 @@ def test_segments_further_ahead_than_the_robot_accepts_are_sent_later():
     assert max(k0 for _, k0 in link.sent) > 250  # yet the whole horizon went, step by step
     assert setup.robot.counters.rejected.get("implausible", 0) == 0
     assert setup.operator.counters.retransmissions == 0  # a held segment's send is its first
-    assert res.summary["predictors_agree"] and res.summary["watchdog_steps"] <= 5
+    # the robot waits on its watchdog only until the first policy (its lead + retry margin)
+    wait = setup.operator.retry_margin + 5
+    assert res.summary["predictors_agree"] and res.summary["watchdog_steps"] <= wait
 
 
 def test_a_segment_held_past_its_end_keeps_its_last_row_for_the_gap_then_the_watchdog():

@@ -502,6 +502,12 @@ class OperatorNode:
             return None
         return max(1, int(limit) - 2 * self.receipt_timeout)
 
+    def _arrival(self, k: int, msg: PolicyMsg) -> int:
+        """The step by which ``msg``, sent at ``k`` behind what its channel holds, arrives."""
+        if self.lead_steps is None or self.encoded_size is None:
+            return k
+        return k + max(0, int(self.lead_steps(k, self.encoded_size(msg))))
+
     def _resend_due(self, k: int, out: list[Message]) -> None:
         """Send again what has no receipt in time: the steps the robot needs next first, a
         few per step; a segment whose steps are all past only settles the record, so at
@@ -525,7 +531,7 @@ class OperatorNode:
         for sent in chosen:
             if sent.held:  # its first time on the link
                 sent.held = False
-                sent.resend_at = k + self.receipt_timeout
+                sent.resend_at = self._arrival(k, sent.msg) + self.receipt_timeout
                 out.append(sent.msg)
                 continue
             sent.resends += 1
