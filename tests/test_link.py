@@ -614,3 +614,16 @@ def test_the_robot_closes_the_final_approach_on_its_own_estimate():
     timed = build_setup(task, 0, link=LinkSettings("timed", latency_s=0.02))
     assert timed.robot.estimated_from == K - 200  # the last 2 s on a timed link
     assert build_setup(task, 0, link=LinkSettings("ideal")).robot.estimated_from is None
+
+
+def test_a_held_segment_is_asked_for_again_only_after_it_could_have_arrived():
+    from evtele.nodes.operator_node import _SentSegment
+
+    op = _op_node(receipt_timeout=10)
+    op.lead_steps = lambda k, nbytes: 30  # a busy channel: 30 steps to deliver
+    op.encoded_size = lambda msg: 100
+    seg = _SentSegment(_policy(400, 5, origin=0), 0, 400, resend_at=50, held=True)
+    op._pending[(0, 400)] = seg
+    steps = _resends(op, 0, 95)[400]
+    assert steps == [50, 90]  # released at 50; again 30 + receipt_timeout steps later
+    assert op.counters.retransmissions == 1
