@@ -15,18 +15,40 @@ import pytest
 
 from evtele.robot import RobotModel, load_robot
 
+#: Under ``make mutation``: at most this many examples per hypothesis test, and no
+#: shrinking (a mutant only needs one failing example, not the smallest one).
+MUTATION_MAX_EXAMPLES = 25
+
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under ``make mutation`` only: run the quickest tests first, so that a mutant is
-    killed by the cheapest test that can kill it (mutmut stops at the first failure and
-    passes the tests in no particular order). Durations come from mutmut's stats run."""
+    """Under ``make mutation`` only (mutmut sets ``MUTANT_UNDER_TEST``): run the quickest
+    tests first, so that a mutant is killed by the cheapest test that can kill it (mutmut
+    stops at the first failure), and make the property tests cheaper (see
+    ``MUTATION_MAX_EXAMPLES``). Durations come from mutmut's stats run."""
     if not os.environ.get("MUTANT_UNDER_TEST"):
         return
+    _cheaper_property_tests(items)
     try:
         durations = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
     except (OSError, ValueError, KeyError):
         return
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
+
+
+def _cheaper_property_tests(items: list[pytest.Item]) -> None:
+    from hypothesis import Phase, settings
+
+    for item in items:
+        test = getattr(item, "obj", None)
+        old = getattr(test, "_hypothesis_internal_use_settings", None)
+        if old is None or getattr(test, "_evtele_mutation_settings", False):
+            continue
+        test._hypothesis_internal_use_settings = settings(  # type: ignore[union-attr]
+            parent=old,
+            max_examples=min(old.max_examples, MUTATION_MAX_EXAMPLES),
+            phases=[p for p in old.phases if p not in (Phase.shrink, Phase.explain)],
+        )
+        test._evtele_mutation_settings = True  # type: ignore[union-attr]
 
 
 #: Seed of the ``rng`` fixture. Fixed so that every failure reproduces.
@@ -39,6 +61,12 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(SEED)
 
 
+# Module-level, not per session: a process that runs pytest several times (mutmut's
+# workers are forked from the process that ran its stats) loads each robot once.
+_LOADED_ROBOTS: dict[str, RobotModel] = {}
+_ROBOT_VARIANTS: dict[tuple[str, str, float], RobotModel] = {}
+
+
 @pytest.fixture(scope="session")
 def robot_loader() -> Callable[..., RobotModel]:
     """``get(name, integrator="euler", ts_s=0.01) -> RobotModel``, loading each robot once.
@@ -46,8 +74,7 @@ def robot_loader() -> Callable[..., RobotModel]:
     Loading ur5 or panda from example-robot-data takes about half a second; the
     Pinocchio model is shared, other options are applied with ``with_options``.
     """
-    loaded: dict[str, RobotModel] = {}
-    variants: dict[tuple[str, str, float], RobotModel] = {}
+    loaded, variants = _LOADED_ROBOTS, _ROBOT_VARIANTS
 
     def get(name: str, integrator: str = "euler", ts_s: float = 0.01) -> RobotModel:
         key = (name, integrator, float(ts_s))

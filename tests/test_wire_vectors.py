@@ -7,6 +7,7 @@ the shipped DBC decodes its frames.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import re
@@ -74,9 +75,16 @@ _ACKED_AS = {
 }
 
 
+@functools.cache
+def _load_dbc() -> cantools.database.Database:
+    # cached in the module: loading takes about a second, and mutmut's workers each run
+    # pytest again in a process forked from one that has loaded it
+    return cantools.database.load_file(ROOT / "interfaces" / "evtele.dbc")  # strict
+
+
 @pytest.fixture(scope="module")
 def dbc() -> cantools.database.Database:
-    return cantools.database.load_file(ROOT / "interfaces" / "evtele.dbc")  # strict
+    return _load_dbc()
 
 
 def _load_generator() -> ModuleType:
