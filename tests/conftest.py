@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,14 +26,43 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     tests first, so that a mutant is killed by the cheapest test that can kill it (mutmut
     stops at the first failure), and make the property tests cheaper (see
     ``MUTATION_MAX_EXAMPLES``). Durations come from mutmut's stats run."""
-    if not os.environ.get("MUTANT_UNDER_TEST"):
+    mutant = os.environ.get("MUTANT_UNDER_TEST")
+    if not mutant:
         return
     _cheaper_property_tests(items)
+    if _on_the_can_bus_only(mutant):
+        kept = [item for item in items if not _runs_a_can_bus(item.nodeid)]
+        if len(kept) < len(items):
+            config.hook.pytest_deselected(items=[i for i in items if i not in kept])
+            items[:] = kept
     try:
         durations = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
     except (OSError, ValueError, KeyError):
         return
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
+
+
+#: Test files (and parameters) that run a CAN bus: threads, ISO-TP timers and timeouts,
+#: so mostly waiting. Under ``make mutation`` they run for the mutants of
+#: ``evtele/transport/`` only; the mutants of the wire format, the nodes, the triggers
+#: and the divergences are judged by the tests of those modules and the memory
+#: transport (a survivor there costs every selected test that runs the function).
+_CAN_BUS_FILES = ("tests/test_transport_can.py", "tests/test_link_can.py")
+
+
+def _on_the_can_bus_only(mutant: str) -> bool:
+    """True unless ``mutant`` (mutmut's ``module.function__mutmut_N``) is in a transport."""
+    return mutant not in ("stats", "fail", "list_all_tests", "mutant_generation") and not (
+        mutant.startswith("evtele.transport.")
+    )
+
+
+def _runs_a_can_bus(nodeid: str) -> bool:
+    path, _, rest = nodeid.partition("::")
+    return path in _CAN_BUS_FILES or (
+        path == "tests/test_transport_conformance.py"
+        and re.search(r"[\[-]can(-fd)?[\]-]", rest) is not None
+    )
 
 
 def _cheaper_property_tests(items: list[pytest.Item]) -> None:

@@ -261,3 +261,119 @@ def test_the_robot_acts_with_the_policy_it_took_and_propagates_with_that_input()
     assert rn.p_check.k == rn.p_hat.k == k + 1
     np.testing.assert_allclose(rn.p_hat.mean, rn.estimator.predict(hat0, want).mean)
     np.testing.assert_allclose(rn.p_check.mean, rn.predictor.predict(check0, want).mean)
+
+
+# ------------------------------------------------------------ the triggers
+def test_thresholds_are_floats_zero_included_and_the_bad_ones_are_named():
+    from evtele.triggers import ControlTrigger, EstimationTrigger, check_threshold
+
+    assert check_threshold(0, "d") == 0.0 and type(check_threshold(0, "d")) is float
+    assert check_threshold(np.float32(0.25), "d") == 0.25
+    assert check_threshold(np.inf, "d") == np.inf
+    for bad in (-1e-12, -1.0, float("nan"), -np.inf):
+        with pytest.raises(ConfigError, match=r"^my_delta=.* must be a number >= 0"):
+            check_threshold(bad, "my_delta")
+    for cls, name in ((EstimationTrigger, "delta_est"), (ControlTrigger, "delta_ctrl")):
+        trigger = cls(np.int64(2))
+        assert getattr(trigger, name) == 2.0 and type(getattr(trigger, name)) is float
+        assert cls(0).decide  # zero is periodic, not refused
+        with pytest.raises(ConfigError, match=rf"^{name}=-1 must be a number >= 0"):
+            cls(-1)
+        with pytest.raises(ConfigError, match=rf"^{name}=nan must be"):
+            cls(float("nan"))
+
+
+def test_the_estimation_trigger_sends_at_the_threshold_and_returns_the_divergence():
+    from evtele.triggers import EstimationTrigger
+
+    p_hat = Gaussian(np.array([0.5, 0.0]), np.eye(2), 0)
+    p_pred = Gaussian(np.zeros(2), np.eye(2), 0)
+    d = kl_gaussian(p_hat.mean, p_hat.cov, p_pred.mean, p_pred.cov)
+    assert d == pytest.approx(0.125)
+    assert EstimationTrigger(0.1).signal(p_hat, p_pred) == d
+    assert EstimationTrigger(0.1).decide(p_hat, p_pred) == (True, d)
+    assert EstimationTrigger(d).decide(p_hat, p_pred) == (True, d)  # eq. 12: >=
+    assert EstimationTrigger(np.nextafter(d, 1.0)).decide(p_hat, p_pred) == (False, d)
+    assert EstimationTrigger(0.0).decide(p_pred, p_pred) == (True, 0.0)  # periodic
+    # the divergence is the trigger's own, in the paper's argument order
+    rev = EstimationTrigger(0.0, divergence=ReversedKLDivergence())
+    q = Gaussian(np.zeros(2), 2.0 * np.eye(2), 0)
+    assert rev.signal(q, p_pred) == pytest.approx(
+        kl_gaussian(p_pred.mean, p_pred.cov, q.mean, q.cov)
+    )
+    assert rev.signal(q, p_pred) != pytest.approx(
+        kl_gaussian(q.mean, q.cov, p_pred.mean, p_pred.cov)
+    )
+
+
+def test_the_control_trigger_compares_the_absolute_cost_difference():
+    from evtele.triggers import ControlTrigger
+
+    assert ControlTrigger.signal(3.0, 1.0) == 2.0
+    assert ControlTrigger.signal(1.0, 3.0) == 2.0
+    assert ControlTrigger.signal(1.0, None) == np.inf
+    assert ControlTrigger.signal(1.0, 0.0) == 1.0
+    t = ControlTrigger(2.0)
+    assert t.decide(3.0, 1.0) == (True, 2.0)  # eq. 16: >=
+    assert t.decide(1.0, 3.0) == (True, 2.0)
+    assert t.decide(2.5, 1.0) == (False, 1.5)
+    assert t.decide(5.0, None) == (True, np.inf)  # the first decision always sends
+    assert ControlTrigger(0.0).decide(1.0, 1.0) == (True, 0.0)
+
+
+# ------------------------------------------------------------ ISO-TP single frames
+def test_single_frames_classic_and_fd_escape_lengths_are_checked():
+    r = Reassembler()
+    assert r.feed(bytes([0x03, 1, 2, 3])) == b"\x01\x02\x03"  # the length fills the frame
+    assert r.feed(bytes([0x02, 7, 8, 0xCC])) == b"\x07\x08"  # padding is dropped
+    assert r.errors == {}
+    assert r.feed(bytes([0x03, 1, 2])) is None  # one byte short
+    assert r.errors == {"isotp_bad_frame": 1}
+    # CAN FD escape: length 0 in the first nibble, the length in byte 1
+    assert r.feed(bytes([0x00, 1, 9])) == b"\x09"
+    assert r.feed(bytes([0x00, 3, 4, 5, 6])) == b"\x04\x05\x06"
+    assert r.errors == {"isotp_bad_frame": 1}
+    for bad in (bytes([0x00]), bytes([0x00, 0x00, 1]), bytes([0x00, 2, 9])):
+        assert r.feed(bad) is None
+    assert r.errors == {"isotp_bad_frame": 4}
+    assert not r.busy
+
+
+def test_a_single_frame_interrupts_a_half_received_message():
+    from evtele.transport.segmentation import IsoTpProfile
+
+    frames = IsoTpProfile(fd=False).segment(bytes(range(20)))
+    assert len(frames) > 1
+    r = Reassembler()
+    assert r.feed(frames[0]) is None and r.busy
+    assert r.feed(bytes([0x01, 0x42])) == b"\x42"
+    assert r.errors == {"isotp_interrupted": 1} and not r.busy
+    for f in frames[:-1]:
+        assert r.feed(f) is None
+    assert r.feed(frames[-1]) == bytes(range(20))
+
+
+# ------------------------------------------------------------ link flags over a task
+def test_with_link_flags_overrides_the_tasks_link_only_when_a_flag_is_given():
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.task import load_task
+    from evtele.transport.config import link_from_args, with_link_flags
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+    assert with_link_flags(_flags([]), task) is task
+    lossy = with_link_flags(_flags(["--loss", "0.25", "--link-seed", "4"]), task)
+    assert lossy is not task and (lossy.link.loss, lossy.link.seed) == (0.25, 4)
+    assert lossy.link.kind == "timed"
+    assert lossy.duration_s == task.duration_s
+    seeded = with_link_flags(_flags(["--link-seed", "4"]), task.with_overrides(link=None))
+    assert (seeded.link.kind, seeded.link.seed) == ("ideal", 4)
+    on_can = with_link_flags(_flags(["--link-seed", "4"]), task.with_overrides(link=None), "can")
+    assert on_can.link.kind == "timed"
+    with pytest.raises(ConfigError, match=r"^--latency, --loss: "):
+        link_from_args(_flags(["--loss", "1.5", "--latency", "0.001"]), None, "memory")
+
+
+def test_one_bit_per_second_is_a_bit_rate():
+    assert parse_bitrate("1") == 1
+    with pytest.raises(ConfigError):
+        parse_bitrate("0")
