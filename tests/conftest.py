@@ -47,7 +47,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 #: ``evtele/transport/`` only; the mutants of the wire format, the nodes, the triggers
 #: and the divergences are judged by the tests of those modules and the memory
 #: transport (a survivor there costs every selected test that runs the function).
-_CAN_BUS_FILES = ("tests/test_transport_can.py", "tests/test_link_can.py")
+_CAN_BUS_FILES = (
+    "tests/test_transport_can.py",
+    "tests/test_link_can.py",
+    "tests/test_mutation_can.py",
+)
 
 
 def _on_the_can_bus_only(mutant: str) -> bool:

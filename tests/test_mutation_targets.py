@@ -377,3 +377,69 @@ def test_one_bit_per_second_is_a_bit_rate():
     assert parse_bitrate("1") == 1
     with pytest.raises(ConfigError):
         parse_bitrate("0")
+
+
+# ------------------------------------------------------------ reading a CAN log
+def test_a_can_log_is_read_in_bus_order_and_every_bad_frame_is_counted(tmp_path):
+    import can
+
+    from evtele.transport import ids
+    from evtele.transport.canlog import read_can_log, read_can_log_entries
+    from evtele.transport.segmentation import IsoTpProfile
+    from evtele.wire import AckMsg, Codec, EstimateMsg, MsgType, ReceiptMsg
+
+    codec = Codec()
+    ack_est = codec.encode(AckMsg(MsgType.ESTIMATE, 5))
+    broken = bytearray(ack_est)
+    broken[3] ^= 0x01
+    receipt = ReceiptMsg(MsgType.ESTIMATE, step=40, at=41, ref=7)
+    rcpt_frames = IsoTpProfile(fd=False).segment(codec.encode(receipt, 300))
+    estimate = EstimateMsg(3, np.arange(4.0), np.eye(4))
+    est_frames = IsoTpProfile(fd=False).segment(codec.encode(estimate, 301))
+    assert len(rcpt_frames) > 1 and len(est_frames) > 1
+    frames = [
+        (1.0, ids.EST_ACK, ack_est, False),
+        (1.1, 0x7F0, b"\x01", False),  # no protocol identifier
+        (1.2, ids.EST_ACK, ack_est, True),  # an extended identifier
+        (1.3, ids.EST_FC, b"\x30\x00\x00", False),  # flow control: skipped, not counted
+        (1.4, ids.EST_ACK, bytes(broken), False),
+        (1.5, ids.EST_ACK, codec.encode(AckMsg(MsgType.POLICY, 6)), False),
+        (1.6, ids.CTRL_ACK, codec.encode(AckMsg(MsgType.ESTIMATE, 7)), False),
+        (1.7, ids.EST_ACK, bytes(broken), False),
+        (1.8, 0x7F1, b"\x02", False),
+        *[(2.0 + 0.01 * i, ids.EST_RCPT, f, False) for i, f in enumerate(rcpt_frames)],
+        (2.5, ids.CTRL_ACK, codec.encode(AckMsg(MsgType.POLICY, 9)), False),
+        (3.0, ids.EST_DATA, est_frames[0], False),  # the log ends inside a message
+    ]
+    path = tmp_path / "can.log"
+    with can.io.CanutilsLogWriter(str(path), channel="vcan0") as writer:
+        for t, can_id, data, ext in frames:
+            writer.on_message_received(
+                can.Message(timestamp=t, arbitration_id=can_id, data=data, is_extended_id=ext)
+            )
+    got = read_can_log_entries(path)
+    assert got.frames == len(frames)
+    assert dict(got.rejected) == {
+        "unknown_id": 3,
+        "crc": 2,
+        "wrong_type": 2,
+        "isotp_truncated_at_end": 1,
+    }
+    assert [(e.can_id, e.seq) for e in got.entries] == [
+        (ids.EST_ACK, 5),
+        (ids.EST_RCPT, 300),
+        (ids.CTRL_ACK, 9),
+    ]
+    t_rcpt = 2.0 + 0.01 * (len(rcpt_frames) - 1)  # when its last frame was seen
+    assert [e.timestamp for e in got.entries] == pytest.approx([1.0, t_rcpt, 2.5])
+    assert all(type(e.timestamp) is float for e in got.entries)
+    assert got.entries[0].msg == AckMsg(MsgType.ESTIMATE, 5)
+    assert got.entries[1].msg == receipt
+    assert read_can_log(path) == []
+    assert read_can_log(path, include_receipts=True) == [receipt]
+    assert read_can_log(path, include_acks=True) == [
+        AckMsg(MsgType.ESTIMATE, 5),
+        AckMsg(MsgType.POLICY, 9),
+    ]
+    with pytest.raises(EvteleError, match="no CAN log at"):
+        read_can_log_entries(tmp_path / "missing.log")
