@@ -30,11 +30,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if not mutant:
         return
     _cheaper_property_tests(items)
-    if _on_the_can_bus_only(mutant):
-        kept = [item for item in items if not _runs_a_can_bus(item.nodeid)]
-        if len(kept) < len(items):
-            config.hook.pytest_deselected(items=[i for i in items if i not in kept])
-            items[:] = kept
+    if not mutant.startswith("evtele."):  # mutmut's own runs: stats, the forced failure
+        return
+    module = mutant.split(".x", 1)[0]
+    kept = [item for item in items if _judges(module, item.nodeid)]
+    if len(kept) < len(items):
+        config.hook.pytest_deselected(items=[i for i in items if i not in kept])
+        items[:] = kept
     try:
         durations = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
     except (OSError, ValueError, KeyError):
@@ -42,23 +44,29 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
 
 
-#: Test files (and parameters) that run a CAN bus: threads, ISO-TP timers and timeouts,
-#: so mostly waiting. Under ``make mutation`` they run for the mutants of
-#: ``evtele/transport/`` only; the mutants of the wire format, the nodes, the triggers
-#: and the divergences are judged by the tests of those modules and the memory
-#: transport (a survivor there costs every selected test that runs the function).
+#: Under ``make mutation``, which selected tests judge the mutants of which module
+#: (mutmut runs every selected test that executes the mutated function, and a surviving
+#: mutant pays for all of them):
+#:
+#: - the tests that run a CAN bus (threads, ISO-TP timers and timeouts: mostly waiting)
+#:   judge the mutants of ``evtele/transport/`` only;
+#: - the episode-level tests (whole episodes over the links) do not judge the mutants
+#:   of the wire format, the triggers and the divergences, whose own tests call them
+#:   directly.
 _CAN_BUS_FILES = (
     "tests/test_transport_can.py",
     "tests/test_link_can.py",
     "tests/test_mutation_can.py",
 )
+_EPISODE_FILES = ("tests/test_link.py", "tests/test_episode.py", "tests/test_linear_nodes.py")
+_BELOW_THE_EPISODE = ("evtele.wire", "evtele.triggers", "evtele.divergence")
 
 
-def _on_the_can_bus_only(mutant: str) -> bool:
-    """True unless ``mutant`` (mutmut's ``module.function__mutmut_N``) is in a transport."""
-    return mutant not in ("stats", "fail", "list_all_tests", "mutant_generation") and not (
-        mutant.startswith("evtele.transport.")
-    )
+def _judges(module: str, nodeid: str) -> bool:
+    """Whether the test ``nodeid`` judges the mutants of ``module`` (``evtele.wire``)."""
+    if _runs_a_can_bus(nodeid) and not module.startswith("evtele.transport"):
+        return False
+    return not (module in _BELOW_THE_EPISODE and nodeid.partition("::")[0] in _EPISODE_FILES)
 
 
 def _runs_a_can_bus(nodeid: str) -> bool:

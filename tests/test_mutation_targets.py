@@ -443,3 +443,10 @@ def test_a_can_log_is_read_in_bus_order_and_every_bad_frame_is_counted(tmp_path)
     ]
     with pytest.raises(EvteleError, match="no CAN log at"):
         read_can_log_entries(tmp_path / "missing.log")
+
+
+def test_a_one_byte_message_is_sent_and_costed():
+    m = LinkModel()
+    t = traffic_cost(m, [1], [1, 1], 1.0)
+    assert (t.messages_est, t.messages_ctrl) == (1, 2)
+    assert (t.frames_est, t.frames_ctrl) == (m.cost(1).frames, 2 * m.cost(1).frames)
