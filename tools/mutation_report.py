@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import time
@@ -54,7 +55,7 @@ def collect() -> tuple[dict[str, Counter[str]], list[str]]:
     return by_module, survivors
 
 
-def report(elapsed_s: float | None) -> int:
+def report(elapsed_s: float | None, cpu_s: float | None = None) -> int:
     by_module, survivors = collect()
     if not by_module:
         print("no mutmut results in mutants/ (run `make mutation`)")
@@ -80,6 +81,8 @@ def report(elapsed_s: float | None) -> int:
         print(f"not checked (run interrupted): {total['not checked']}")
     if elapsed_s is not None:
         print(f"runtime: {elapsed_s / 60:.1f} min")
+    if cpu_s is not None:  # the machine may be shared: the CPU time says what the run cost
+        print(f"CPU time (user + system, mutmut and its workers): {cpu_s / 60:.1f} min")
     out = MUTANTS / "survivors.txt"
     out.write_text("\n".join(survivors) + "\n")
     print(f"each survivor: {out.relative_to(ROOT)}; `mutmut show NAME` prints its diff")
@@ -91,7 +94,7 @@ def main() -> int:
     ap.add_argument("--run", action="store_true", help="run mutmut first (default: off)")
     ap.add_argument("--jobs", type=int, default=2, help="mutmut workers (default: 2)")
     args = ap.parse_args()
-    elapsed = None
+    elapsed = cpu = None
     if args.run:
         t0 = time.monotonic()
         mutmut = Path(sys.executable).parent / "mutmut"
@@ -100,9 +103,11 @@ def main() -> int:
         with open(MUTANTS / "run.log", "w") as log:  # mutmut's progress display
             r = subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         elapsed = time.monotonic() - t0
+        usage = resource.getrusage(resource.RUSAGE_CHILDREN)  # waited-for descendants
+        cpu = usage.ru_utime + usage.ru_stime
         if r.returncode != 0:
             print(f"mutmut run exited {r.returncode}", file=sys.stderr)
-    return report(elapsed)
+    return report(elapsed, cpu)
 
 
 if __name__ == "__main__":
