@@ -450,3 +450,74 @@ def test_a_one_byte_message_is_sent_and_costed():
     t = traffic_cost(m, [1], [1, 1], 1.0)
     assert (t.messages_est, t.messages_ctrl) == (1, 2)
     assert (t.frames_est, t.frames_ctrl) == (m.cost(1).frames, 2 * m.cost(1).frames)
+
+
+# ------------------------------------------------------------ compact policies on the wire
+def _compact(encoding, origin=None):
+    from evtele.wire import PolicyMsg
+
+    rng = np.random.default_rng(4)
+    M, nu, nx = 12, 2, 3
+    F, r, x_ref = rng.normal(size=(M, nu, nx)), rng.normal(size=(M, nu)), rng.normal(size=(M, nx))
+    return PolicyMsg(7, F, r, origin=origin, encoding=encoding, x_ref=x_ref)
+
+
+def _sealed(data):
+    import zlib
+
+    return data[:-4] + (zlib.crc32(data[:-4]) & 0xFFFFFFFF).to_bytes(4, "little")
+
+
+def _reason_of(data):
+    from evtele.wire import Codec, WireFormatError
+
+    with pytest.raises(WireFormatError) as err:
+        Codec().decode(data)
+    return err.value.reason
+
+
+@pytest.mark.parametrize("encoding", ["knots16", "knots32z"])
+@pytest.mark.parametrize("origin", [None, 5], ids=["whole", "segment"])
+def test_a_compact_policy_decodes_to_its_header_fields_and_keeps_its_body(encoding, origin):
+    from evtele.wire import Codec, MsgType
+
+    codec = Codec("float64")  # the float format of a compact body is its encoding's
+    msg = _compact(encoding, origin)
+    data = codec.encode(msg, 33)
+    packet = codec.unpack(data)
+    assert (packet.msg_type, packet.seq, packet.size) == (MsgType.POLICY, 33, len(data))
+    assert packet.float_format == "float32"
+    got = packet.msg
+    assert (got.k0, got.origin, got.encoding, got.horizon, got.nu, got.nx) == (
+        7,
+        origin,
+        encoding,
+        12,
+        2,
+        3,
+    )
+    assert got.body == data[16 if origin is None else 20 : -4]
+    assert codec.encode(got, 33) == data  # re-encodes to the same bytes, from its body
+    assert codec.encoded_size(got) == codec.encoded_size(msg) == len(data)
+    assert data[4] == (0 if origin is None else 2)  # flags: the segment bit only
+
+
+def test_broken_compact_headers_are_refused_for_their_reason():
+    import struct
+
+    from evtele.wire import Codec, WireFormatError
+
+    whole = Codec().encode(_compact("knots16"), 1)
+    seg = Codec().encode(_compact("knots16", origin=5), 1)
+    assert _reason_of(_sealed(whole[:4] + b"\x01" + whole[5:])) == "reserved"  # float64 flag
+    assert _reason_of(_sealed(whole[:4] + b"\x03" + whole[5:])) == "reserved"
+    assert _reason_of(_sealed(whole[:5] + b"\x00" + whole[6:])) == "dims"  # nx = 0
+    assert _reason_of(_sealed(whole[:6] + b"\x00" + whole[7:])) == "dims"  # nu = 0
+    for M in (0, (1 << 20) + 1):
+        assert _reason_of(_sealed(whole[:12] + struct.pack("<I", M) + whole[16:])) == "dims"
+    with pytest.raises(WireFormatError, match="shorter than a segment header") as err:
+        Codec().decode(_sealed(seg[:16] + b"\x00\x00\x00\x00"))  # no room for the origin
+    assert err.value.reason == "truncated"
+    with pytest.raises(WireFormatError) as err:  # the header is whole, the body is empty
+        Codec().decode(_sealed(seg[:20] + b"\x00\x00\x00\x00"))
+    assert "segment header" not in str(err.value)
