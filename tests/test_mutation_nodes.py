@@ -154,3 +154,105 @@ def test_an_unusable_policy_is_counted_under_its_reason(msg, k, limits, reason):
     c = NodeCounters()
     assert policy_from_msg(msg, 2, 1, U_MIN, U_MAX, k, c, limits) is None
     assert dict(c.rejected) == {reason: 1}
+
+
+# ------------------------------------------------------------ the policy timeline
+def _reference_segment_at(segments, k):
+    """The rule of evtele/nodes/timeline.py, by brute force: among the segments in force
+    by ``k``, the newest origin; of that origin, the segment that starts last."""
+    live = [s for s in segments if s.k_sw <= k]
+    if not live:
+        return None
+    origin = max(s.origin for s in live)
+    ours = [s for s in live if s.origin == origin]
+    return max(ours, key=lambda s: (s.k0, s.k_sw))
+
+
+def _policy(k0, M, tag):
+    # u = F x + r with a distinct r per segment and step: which row ran is visible
+    F = np.full((M, 1, 2), 0.01 * tag)
+    r = (1000.0 * tag + np.arange(M, dtype=float))[:, None]
+    return AffinePolicy(k0, F, r)
+
+
+def test_the_timeline_runs_the_segment_the_rule_names_at_every_step():
+    from evtele.nodes.timeline import PolicyTimeline, TimelinePolicy
+
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        tl = PolicyTimeline(1)
+        assert tl.segment_at(0) is None and tl.newest_origin is None and len(tl) == 0
+        np.testing.assert_array_equal(tl.input(3, np.ones(2)), [0.0])
+        added = {}
+        for tag in range(1, int(rng.integers(1, 9))):
+            origin = int(rng.integers(0, 4)) * 10
+            k0 = origin + int(rng.integers(0, 10))
+            if (origin, k0) in added:
+                continue
+            k_sw = k0 + int(rng.integers(0, 4))
+            seg = tl.add(origin, k0, k_sw, _policy(k0, int(rng.integers(1, 6)), tag))
+            assert (seg.origin, seg.k0, seg.k_sw) == (origin, k0, k_sw) and tl.last is seg
+            added[(origin, k0)] = seg
+            if rng.random() < 0.3:  # a receipt moves or removes a segment
+                o, k = list(added)[int(rng.integers(0, len(added)))]
+                old = added.pop((o, k))
+                new_sw = None if rng.random() < 0.5 else old.k_sw + int(rng.integers(0, 3))
+                changed = tl.correct(o, k, new_sw)
+                if new_sw is None:
+                    assert changed == old.k_sw
+                else:
+                    assert changed == (None if new_sw == old.k_sw else min(old.k_sw, new_sw))
+                    added[(o, k)] = tl.find(o, k)
+                    assert added[(o, k)].k_sw == new_sw
+        segs = list(added.values())
+        assert len(tl) == len(segs) and set(tl.segments) == set(segs)
+        assert tl.newest_origin == (max(s.origin for s in segs) if segs else None)
+        copy = tl.copy()
+        for k in range(0, 45):
+            want = _reference_segment_at(segs, k)
+            assert tl.segment_at(k) == want, k
+            assert copy.segment_at(k) == want
+            x = np.array([1.0, -2.0])
+            u = tl.input(k, x)
+            np.testing.assert_array_equal(u, [0.0] if want is None else want.policy(k, x))
+            assert tl.policy_at(k) is (None if want is None else want.policy)
+            assert tl.single_from(k) == all(s.k_sw <= k for s in segs)
+        for o in {s.origin for s in segs} | {99}:
+            mine = [s for s in segs if s.origin == o]
+            assert tl.segments_of(o) == tuple(sorted(mine, key=lambda s: (s.k_sw, s.k0)))
+        assert tl.switch_steps(3, 30) == sorted({s.k_sw for s in segs if 3 < s.k_sw < 30})
+        assert tl.find(99, 0) is None and tl.find(0, 99) is None
+        assert tl.correct(99, 0, 5) is None and tl.correct(0, 999, 5) is None
+        # as one policy from step 2 on: the same inputs, row by row and at once
+        tp = TimelinePolicy(tl, 2, 40, np.array([-1e9]), np.array([1e9]))
+        assert (tp.k0, tp.horizon, tp.nu) == (2, 38, 1)
+        F_out, r_out = np.full((38, 1, 2), np.nan), np.full((38, 1), np.nan)
+        tp.affine_rows(2, 38, 2, F_out, r_out)
+        for i in range(38):
+            F_i, r_i = tp.affine_terms(i)
+            np.testing.assert_array_equal(r_out[i], r_i)
+            np.testing.assert_array_equal(F_out[i], 0.0 if F_i is None else F_i)
+            x = np.array([0.5, 0.25])
+            np.testing.assert_allclose(tp(2 + i, x), F_out[i] @ x + r_out[i], rtol=1e-12)
+    # removing the last segment of an origin forgets the origin
+    tl = PolicyTimeline(1)
+    tl.add(5, 5, 5, _policy(5, 2, 1))
+    tl.add(9, 9, 9, _policy(9, 2, 2))
+    assert tl.correct(9, 9, None) == 9 and tl.newest_origin == 5 and tl.segments_of(9) == ()
+    assert tl.segment_at(20).origin == 5
+    assert TimelinePolicy(tl, 7, 7, np.array([-1.0]), np.array([1.0])).horizon == 1
+
+
+@pytest.mark.parametrize("look_first", [False, True], ids=["cold", "cached"])
+def test_of_two_segments_with_the_same_start_the_later_switch_is_in_force(look_first):
+    from evtele.nodes.timeline import PolicyTimeline
+
+    tl = PolicyTimeline(1)
+    a = tl.add(0, 5, 5, _policy(5, 3, 1))
+    if look_first:  # the running best is kept and extended by an append
+        assert tl.segment_at(6) is a
+    b = tl.add(0, 5, 7, _policy(5, 3, 2))  # the same segment again, switching later
+    assert tl.segment_at(6) is a
+    assert tl.segment_at(7) is b and tl.segment_at(30) is b
+    c = tl.add(0, 4, 8, _policy(4, 3, 3))  # an earlier start switching later: not in force
+    assert tl.segment_at(9) is b and c in tl.segments
