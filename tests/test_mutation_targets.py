@@ -161,6 +161,14 @@ def test_the_operator_sends_adopts_and_costs_the_compact_policy_it_chose():
     assert dec.J_exec == pytest.approx(J_sent, rel=1e-12)
     designed = op.controller.cost_of(op.controller.last_result.policy, 0, x0)
     assert dec.J_new != designed  # the compact form is not the designed policy
+    # a whole policy, not a segment; encoded around the nominal states it was designed on
+    from evtele import policy_codec
+
+    assert op.segment_steps == 0 and msg.origin is None and msg.k0 == 0
+    xs = np.asarray(op.controller.last_result.xs)[: full.horizon]
+    enc = policy_codec.make_encoding(dec.encoding)  # the preset, with its knot tolerance
+    assert msg.body == enc.encode_body(full.F, full.r, xs, "float32")
+    assert msg.body != enc.encode_body(full.F, full.r, None, "float32")
 
 
 def test_the_reversed_kl_is_the_kl_with_the_beliefs_swapped():
