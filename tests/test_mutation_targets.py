@@ -529,3 +529,59 @@ def test_broken_compact_headers_are_refused_for_their_reason():
     with pytest.raises(WireFormatError) as err:  # the header is whole, the body is empty
         Codec().decode(_sealed(seg[:20] + b"\x00\x00\x00\x00"))
     assert "segment header" not in str(err.value)
+
+
+def test_can_fd_frame_bits_at_the_crc_boundary_and_with_extended_identifiers():
+    from evtele.transport.timing import fd_frame_bits
+
+    # no stuffing: arbitration 17 (36 extended) + 10 + IFS 3; data 5 + 8n + 4 + CRC + fixed stuff
+    assert fd_frame_bits(16, stuffing="none") == (30, 5 + 128 + 4 + 17 + 6)
+    assert fd_frame_bits(17, stuffing="none") == (30, 5 + 160 + 4 + 21 + 7)  # padded to 20
+    assert fd_frame_bits(16, extended_id=True, stuffing="none") == (49, 5 + 128 + 4 + 17 + 6)
+    assert fd_frame_bits(8, stuffing="none", ifs_bits=11) == (38, 5 + 64 + 4 + 17 + 6)
+
+
+def test_first_and_consecutive_frames_are_checked_for_their_lengths():
+    from evtele.transport.segmentation import IsoTpProfile
+
+    def first(length, size=8):  # a classic first frame announcing ``length`` bytes
+        return bytes([0x10 | (length >> 8), length & 0xFF]) + bytes(range(size - 2))
+
+    r = Reassembler(max_size=100)
+    assert r.feed(first(7)[:7]) is None  # shorter than 8
+    assert r.feed(first(20, 9)) is None  # 9 bytes is no CAN FD length
+    assert r.feed(first(6)) is None  # 6 bytes fit this frame: a single frame was due
+    assert r.errors == {"isotp_bad_frame": 3} and not r.busy
+    assert r.feed(first(7)) is None and r.busy  # 7 > 6: a real first frame
+    assert r.feed(bytes([0x21, 6])) == bytes(range(6)) + b"\x06"
+    assert r.feed(first(100)) is None and r.busy  # max_size itself is allowed
+    r.feed(first(8))  # interrupts it
+    assert r.errors == {"isotp_bad_frame": 3, "isotp_interrupted": 1}
+    assert r.feed(first(101)) is None and not r.busy
+    assert r.errors["isotp_too_long"] == 1
+    # a consecutive frame shorter than the first one, with more to come: refused
+    r = Reassembler()
+    assert r.feed(first(20)) is None
+    assert r.feed(bytes([0x21, 1, 2])) is None and not r.busy
+    assert r.errors == {"isotp_bad_frame": 1}
+    # the escape for lengths over 4095: 32 bits, big-endian
+    big = bytes(range(256)) * 20
+    frames = IsoTpProfile(fd=True).segment(big)
+    assert frames[0][:2] == b"\x10\x00" and int.from_bytes(frames[0][2:6], "big") == len(big)
+    r = Reassembler()
+    out = [r.feed(f) for f in frames]
+    assert out[-1] == big and out[:-1] == [None] * (len(frames) - 1) and not r.errors
+
+
+def test_a_previewed_segment_keeps_its_origin_and_its_nominal_states():
+    from evtele import policy_codec
+    from evtele.wire import Codec
+
+    codec = Codec()
+    seg = _compact("knots16", origin=5)
+    for name in ("full", "knots16"):
+        got = codec.preview(seg, policy_codec.make_encoding(name))
+        assert (got.k0, got.origin) == (7, 5)
+        assert codec.decode(codec.encode(got, 9)) == got
+    enc = policy_codec.make_encoding("knots16")
+    assert codec.preview(seg, enc).body == enc.encode_body(seg.F, seg.r, seg.x_ref, "float32")
