@@ -539,7 +539,6 @@ class Codec:
                 return head + len(msg.body) + CRC_SIZE
             if msg.encoding != "full":
                 return len(self.encode(msg, 0))
-            return policy_size(msg.nx, msg.nu, msg.horizon, self.float_format)
             return policy_size(
                 msg.nx, msg.nu, msg.horizon, self.float_format, msg.origin is not None
             )

@@ -101,6 +101,20 @@ def test_policy_roundtrip(fmt: str, msg: PolicyMsg, seq: int) -> None:
     assert codec.unpack(data).seq == seq
 
 
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("origin", [None, 7])
+def test_encoded_size_is_what_encode_writes_for_whole_policies_and_segments(
+    fmt: str, origin: int | None
+) -> None:
+    """The bus-time model charges ``encoded_size``: a segment's 4 extra header bytes count."""
+    codec = Codec(fmt)  # type: ignore[arg-type]
+    rng = np.random.default_rng(3)
+    msg = PolicyMsg(12, rng.normal(size=(5, 2, 4)), rng.normal(size=(5, 2)), origin=origin)
+    n = len(codec.encode(msg, 1))
+    assert codec.encoded_size(msg) == n
+    assert n == policy_size(4, 2, 5, fmt, origin is not None)  # type: ignore[arg-type]
+
+
 @given(acked=st.sampled_from([MsgType.ESTIMATE, MsgType.POLICY]), seq=st.integers(0, 0xFFFF))
 def test_ack_roundtrip(acked: MsgType, seq: int) -> None:
     codec = Codec()
