@@ -72,3 +72,46 @@ def test_closed_loop_paper_episode_reaches_the_goal() -> None:
         robot, ctrl, x0, K, replan_every=100, delta_ctrl=1e-6, noise_std=2e-4, seed=0
     )
     assert np.abs(x - xg)[:2].max() < 0.01
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "ur5"])
+def test_table_kernel_rollouts_equal_the_per_array_kernels_bit_for_bit(name) -> None:
+    """The two-argument table kernel (C-contiguous arrays) against the per-array kernels.
+
+    A Fortran-ordered copy of ``F`` (or of ``Fx``) makes the rollout take the
+    per-array path; the results must be the same bits, with and without
+    Jacobians and gaps, and for ``linearize``.
+    """
+    robot = load_robot(name)
+    td = TrajectoryDynamics(robot)
+    rng = np.random.default_rng(1)
+    T, nx, nu = 30, robot.nx, robot.nu
+    F = 0.5 * rng.standard_normal((T, nu, nx))
+    r = 5.0 * rng.standard_normal((T, nu))
+    gaps = 1e-3 * rng.standard_normal((T + 1, nx))
+    x0 = 0.3 * rng.standard_normal(nx)
+    F_f = np.asfortranarray(F)
+    xs0, us0 = np.zeros((T + 1, nx)), np.zeros((T, nu))
+    assert td._table(xs0, us0, F, r, None, None, None, 0.0) is not None
+    assert td._table(xs0, us0, F_f, r, None, None, None, 0.0) is None
+
+    def run(Fm, jac, with_gaps):
+        xs, us = np.zeros((T + 1, nx)), np.zeros((T, nu))
+        Fx = np.zeros((T, nx, nx)) if jac else None
+        Fu = np.zeros((T, nx, nu)) if jac else None
+        g = gaps if with_gaps else None
+        assert td.rollout(x0, Fm, r, xs, us, Fx, Fu, g, 0.25 if with_gaps else 0.0)
+        return [a for a in (xs, us, Fx, Fu) if a is not None]
+
+    for jac in (False, True):
+        for with_gaps in (False, True):
+            fast, ref = run(F, jac, with_gaps), run(F_f, jac, with_gaps)
+            for a, b in zip(fast, ref, strict=True):
+                assert a.tobytes() == b.tobytes(), (jac, with_gaps)
+    xs, us, Fx, Fu = run(F, True, False)
+    Fx2, Fu2 = np.zeros_like(Fx), np.zeros_like(Fu)
+    td.linearize(xs, us, Fx2, Fu2)
+    Fx3, Fu3 = np.asfortranarray(np.zeros_like(Fx)), np.zeros_like(Fu)
+    td.linearize(xs, us, Fx3, Fu3)  # Fortran-ordered Fx: the per-array kernel
+    assert Fx2.tobytes() == Fx.tobytes() and Fu2.tobytes() == Fu.tobytes()
+    assert np.ascontiguousarray(Fx3).tobytes() == Fx.tobytes() and Fu3.tobytes() == Fu.tobytes()

@@ -18,6 +18,8 @@ module's docstring).
 from __future__ import annotations
 
 import numpy as np
+from numba import carray, types
+from numba.extending import intrinsic
 
 from evtele._jit import njit
 from evtele._linalg import cholesky_lower, euler_step_jacobians, forward_substitution
@@ -103,6 +105,93 @@ def euler_post_jac_gap(
     """:func:`euler_jacobians` at knot ``t`` then :func:`euler_post_gap`."""
     euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
     euler_post_gap(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c)
+
+
+# The per-knot table of :func:`euler_knot`: addresses of the arrays, then sizes.
+(
+    TAB_XS,
+    TAB_US,
+    TAB_F,
+    TAB_R,
+    TAB_LOHI,
+    TAB_DDQ,
+    TAB_DQ,
+    TAB_DV,
+    TAB_MINV,
+    TAB_FX,
+    TAB_FU,
+    TAB_GAPS,
+    TAB_SCALARS,
+    TAB_T,
+    TAB_NX,
+    TAB_NU,
+    TAB_NV,
+    TAB_CLIP,
+) = range(18)
+TAB_SIZE = 18
+
+
+@intrinsic
+def _f64_ptr(typingctx, addr):  # pragma: no cover - compiled
+    """The integer ``addr`` as a ``float64*`` (for ``numba.carray``)."""
+    if not isinstance(addr, types.Integer):
+        return None
+    ptr = types.CPointer(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(ptr))
+
+    return ptr(addr), codegen
+
+
+@njit(cache=True)
+def euler_knot(t, tab):  # pragma: no cover - compiled
+    """One knot of a rollout: :func:`euler_post_jac` (or its variants) from a table.
+
+    ``tab [TAB_SIZE] int64`` holds the addresses of C-contiguous float64 arrays
+    (``xs [T+1, nx]``, ``us [T, nu]``, ``F [T, nu, nx]``, ``r [T, nu]``,
+    ``lohi [2, nu]``, Pinocchio's ``ddq [nv]``, ``ddq_dq``, ``ddq_dv``,
+    ``Minv [nv, nv]``, ``Fx [T, nx, nx]``, ``Fu [T, nx, nu]`` and ``gaps
+    [T+1, nx]``, the last three 0 when absent, ``[dt, c]``) and the sizes. Two
+    arguments instead of fifteen: the per-knot call is dominated by numba
+    unboxing its arguments (about 60 ns per array), and a rollout makes one
+    call per knot. The arithmetic is that of the kernels it calls.
+    """
+    T, nx, nu, nv = tab[TAB_T], tab[TAB_NX], tab[TAB_NU], tab[TAB_NV]
+    clip = tab[TAB_CLIP] != 0
+    sc = carray(_f64_ptr(tab[TAB_SCALARS]), 2)
+    dt, c = sc[0], sc[1]
+    xs = carray(_f64_ptr(tab[TAB_XS]), (T + 1, nx))
+    us = carray(_f64_ptr(tab[TAB_US]), (T, nu))
+    F = carray(_f64_ptr(tab[TAB_F]), (T, nu, nx))
+    r = carray(_f64_ptr(tab[TAB_R]), (T, nu))
+    lohi = carray(_f64_ptr(tab[TAB_LOHI]), (2, nu))
+    ddq = carray(_f64_ptr(tab[TAB_DDQ]), nv)
+    if tab[TAB_FX] != 0:
+        da_dq = carray(_f64_ptr(tab[TAB_DQ]), (nv, nx - nv))
+        da_dv = carray(_f64_ptr(tab[TAB_DV]), (nv, nv))
+        minv = carray(_f64_ptr(tab[TAB_MINV]), (nv, nv))
+        Fx = carray(_f64_ptr(tab[TAB_FX]), (T, nx, nx))
+        Fu = carray(_f64_ptr(tab[TAB_FU]), (T, nx, nu))
+        euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
+    if tab[TAB_GAPS] != 0:
+        gaps = carray(_f64_ptr(tab[TAB_GAPS]), (T + 1, nx))
+        euler_post_gap(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c)
+    else:
+        euler_post(t, xs, us, F, r, lohi, dt, clip, ddq)
+
+
+@njit(cache=True)
+def euler_knot_jac(t, tab):  # pragma: no cover - compiled
+    """:func:`euler_jacobians` at knot ``t`` from the table of :func:`euler_knot`."""
+    T, nx, nu, nv = tab[TAB_T], tab[TAB_NX], tab[TAB_NU], tab[TAB_NV]
+    dt = carray(_f64_ptr(tab[TAB_SCALARS]), 2)[0]
+    da_dq = carray(_f64_ptr(tab[TAB_DQ]), (nv, nx - nv))
+    da_dv = carray(_f64_ptr(tab[TAB_DV]), (nv, nv))
+    minv = carray(_f64_ptr(tab[TAB_MINV]), (nv, nv))
+    Fx = carray(_f64_ptr(tab[TAB_FX]), (T, nx, nx))
+    Fu = carray(_f64_ptr(tab[TAB_FU]), (T, nx, nu))
+    euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
 
 
 @njit(cache=True)

@@ -94,6 +94,8 @@ class TrajectoryDynamics:
             self._minv = self._data.Minv
             self.nq = int(robot.nq)  # type: ignore[attr-defined]
         self._view_cache: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+        self._tab_const: np.ndarray | None = None
+        self._tab_scalars = np.zeros(2)  # [dt, gap scale] read by kern.euler_knot
         self._scratch: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -------------------------------------------------------------- helpers
@@ -143,6 +145,66 @@ class TrajectoryDynamics:
         xs, us, F, r = self._scratch
         return xs[: T + 1], us[:T], F[:T], r[:T]
 
+    def _table(
+        self,
+        xs: np.ndarray,
+        us: np.ndarray,
+        F: np.ndarray | None,
+        r: np.ndarray | None,
+        Fx: np.ndarray | None,
+        Fu: np.ndarray | None,
+        gaps: np.ndarray | None,
+        c: float,
+    ) -> np.ndarray | None:
+        """The table of :func:`~evtele.control._kernels.euler_knot` for one rollout.
+
+        ``None`` when an array is not C-contiguous float64 of at least the
+        needed rows (the caller then uses the per-array kernels). The table
+        holds raw addresses: it is valid while the caller holds the arrays,
+        i.e. during the one rollout it is built for.
+        """
+        T, nx, nu = us.shape[0], self.nx, self.nu
+        jac = Fx is not None and Fu is not None
+        arrays: list[tuple[np.ndarray, tuple[int, ...]]] = [(xs, (T + 1, nx)), (us, (T, nu))]
+        if F is not None and r is not None:
+            arrays += [(F, (T, nu, nx)), (r, (T, nu))]
+        if jac:
+            arrays += [(Fx, (T, nx, nx)), (Fu, (T, nx, nu))]
+        if gaps is not None:
+            arrays.append((gaps, (T + 1, nx)))
+        for a, shape in arrays:
+            if (
+                a.dtype != np.float64
+                or not a.flags.c_contiguous
+                or a.shape[1:] != shape[1:]
+                or a.shape[0] < shape[0]
+            ):
+                return None
+        if self._tab_const is None:
+            pin_bufs = (self._ddq, self._da_dq, self._da_dv, self._minv, self.lohi)
+            if not all(b.dtype == np.float64 and b.flags.c_contiguous for b in pin_bufs):
+                self._tab_const = np.zeros(0, dtype=np.int64)  # never use the table
+            else:
+                self._tab_const = np.zeros(kern.TAB_SIZE, dtype=np.int64)
+        if self._tab_const.size == 0:
+            return None
+        tab = self._tab_const.copy()
+        sc = self._tab_scalars
+        sc[0], sc[1] = self.dt, c
+        addr = _address
+        tab[kern.TAB_XS], tab[kern.TAB_US] = addr(xs), addr(us)
+        tab[kern.TAB_F], tab[kern.TAB_R] = addr(F), addr(r)
+        tab[kern.TAB_LOHI], tab[kern.TAB_DDQ] = addr(self.lohi), addr(self._ddq)
+        tab[kern.TAB_DQ], tab[kern.TAB_DV] = addr(self._da_dq), addr(self._da_dv)
+        tab[kern.TAB_MINV], tab[kern.TAB_SCALARS] = addr(self._minv), addr(sc)
+        if jac:
+            tab[kern.TAB_FX], tab[kern.TAB_FU] = addr(Fx), addr(Fu)
+        if gaps is not None:
+            tab[kern.TAB_GAPS] = addr(gaps)
+        tab[kern.TAB_T], tab[kern.TAB_NX], tab[kern.TAB_NU] = T, nx, nu
+        tab[kern.TAB_NV], tab[kern.TAB_CLIP] = self._ddq.shape[0], int(self.has_limits)
+        return tab
+
     # -------------------------------------------------------------- rollout
     def rollout(
         self,
@@ -178,6 +240,20 @@ class TrajectoryDynamics:
         kern.affine_input(0, xs, us, F, r, self.lohi, clip)
         qv, vv, uv = self._views(xs, us)
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
+        tab = self._table(xs, us, F, r, Fx, Fu, None, 0.0)
+        if tab is not None:
+            knot = _entry_point(kern.euler_knot)
+            if Fx is None or Fu is None:
+                aba = pin.aba
+                for t in range(T):
+                    aba(m, d, qv[t], vv[t], uv[t])
+                    knot(t, tab)
+            else:
+                cad = pin.computeABADerivatives
+                for t in range(T):
+                    cad(m, d, qv[t], vv[t], uv[t])
+                    knot(t, tab)
+            return bool(np.all(np.isfinite(xs[T])))
         ddq = self._ddq
         if Fx is None or Fu is None:
             aba = pin.aba
@@ -230,6 +306,14 @@ class TrajectoryDynamics:
         kern.affine_input(0, xs, us, F, r, self.lohi, clip)
         qv, vv, uv = self._views(xs, us)
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
+        tab = self._table(xs, us, F, r, Fx, Fu, gaps, c)
+        if tab is not None:
+            knot = _entry_point(kern.euler_knot)
+            step = pin.aba if Fx is None or Fu is None else pin.computeABADerivatives
+            for t in range(T):
+                step(m, d, qv[t], vv[t], uv[t])
+                knot(t, tab)
+            return bool(np.all(np.isfinite(xs[T])))
         ddq = self._ddq
         if Fx is None or Fu is None:
             aba, post = pin.aba, kern.euler_post_gap
@@ -297,6 +381,13 @@ class TrajectoryDynamics:
         m, d, dt = self._model, self._data, self.dt
         cad = pin.computeABADerivatives
         dq, dv, minv = self._da_dq, self._da_dv, self._minv
+        tab = self._table(xs, us, None, None, Fx, Fu, None, 0.0)
+        if tab is not None:
+            knot = _entry_point(kern.euler_knot_jac)
+            for t in range(T):
+                cad(m, d, qv[t], vv[t], uv[t])
+                knot(t, tab)
+            return
         jac = _entry(kern.euler_jacobians, 0, dt, dq, dv, minv, Fx, Fu)
         for t in range(T):
             cad(m, d, qv[t], vv[t], uv[t])
@@ -318,6 +409,25 @@ def _entry(kernel: Any, *args: Any) -> Any:
     except Exception:  # noqa: BLE001 - any doubt: the dispatcher
         return kernel
     return kernel if cres is None else cres.entry_point
+
+
+def _address(a: np.ndarray | None) -> int:
+    return 0 if a is None else int(a.__array_interface__["data"][0])
+
+
+def _entry_point(kernel: Any) -> Any:
+    """A numba kernel's compiled entry point once it has exactly one signature, else the kernel.
+
+    Calling the entry point skips the dispatcher's type resolution (about
+    100 ns of a 400 ns call); the table kernels are only ever called with
+    ``(int, int64 array)``, so there is one signature. The first call of a
+    process compiles (or loads) through the kernel itself.
+    """
+    sigs = kernel.signatures
+    if len(sigs) != 1:
+        return kernel
+    ovl = getattr(kernel, "overloads", {}).get(sigs[0])
+    return getattr(ovl, "entry_point", None) or kernel
 
 
 _local = threading.local()
