@@ -66,3 +66,45 @@ def test_default_task_laws_agree_when_periodic() -> None:
     b = run_episode(t.with_overrides(control_law="predicted"), 1).arrays
     for key in ("x_true", "x_hat", "x_check", "u"):
         assert np.array_equal(a[key], b[key]), key
+
+
+def test_code_state_digest_covers_the_closed_loop_sources_only(validate, tmp_path) -> None:
+    files = {
+        "evtele/control/ilqg.py": "x = 1\n",
+        "evtele/viz/scene.py": "y = 1\n",
+        "robots/arm/reach.toml": "a = 1\n",
+        "tools/validate_robots.py": "z = 1\n",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    d0 = validate.code_state(tmp_path)
+    assert d0["commit"] == "unknown" and len(d0["digest"]) == 16
+    (tmp_path / "evtele/viz/scene.py").write_text("y = 2\n")  # display code: same closed loop
+    (tmp_path / "evtele/control/__pycache__").mkdir()
+    (tmp_path / "evtele/control/__pycache__/ilqg.nbi").write_bytes(b"\0")
+    assert validate.code_state(tmp_path)["digest"] == d0["digest"]
+    for rel in ("evtele/control/ilqg.py", "robots/arm/reach.toml"):
+        (tmp_path / rel).write_text("changed\n")
+        d1 = validate.code_state(tmp_path)["digest"]
+        assert d1 != d0["digest"], rel
+        d0["digest"] = d1
+
+
+def test_report_flags_records_made_by_other_code(validate) -> None:
+    state = {"commit": "c" * 40, "dirty": False, "digest": "0123456789abcdef"}
+    base = dict(task="t", mode="event", duration_s=3.0, ok=True, pos_err=0.01, dist=1.0,
+                vel_err=0.0, replan_failed=0, limit_violation=0.0, wall_s=1.0)  # fmt: skip
+    runs = [
+        validate.Run(seed=0, code=dict(state), **base),
+        validate.Run(seed=1, code=None, **base),  # a record from before records had code
+        validate.Run(seed=2, code=dict(state, digest="fedcba9876543210"), **base),
+    ]
+    (row,) = validate.table(runs, state)
+    assert row["n_runs"] == 3 and row["n_other_code"] == 2
+    md = validate.markdown([row], [], 3, state)
+    assert "0123456789abcdef" in md and "1 of the 3 records were made by it" in md
+    assert md.splitlines()[-3].endswith("| 2 |")
+    (row,) = validate.table(runs[:1], state)
+    assert row["n_other_code"] == 0
+    assert "All 1 records were made by it" in validate.markdown([row], [], 1, state)

@@ -16,6 +16,14 @@ over the joints), its ratio to the start-goal distance, the worst final
 joint-velocity error (rad/s), the replans that failed (kept the previous
 policy) and the joint-limit violation. The last line is one JSON object.
 
+Each record says which code produced it (``code``: the git commit, whether
+the closed-loop sources differed from it, and ``digest``, a SHA-256 over the
+closed-loop sources and the versions of the packages that compute the
+dynamics, see :func:`code_state`), with its CPU time (``cpu_s``). The report
+counts, per row, the records made by other code (a different digest, or none
+recorded); ``--current-only`` leaves them out of the table and
+``--rerun-other-code`` runs them again.
+
 Usage::
 
     python tools/validate_robots.py                 # everything, 5 seeds, 3 s and 10 s
@@ -25,10 +33,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import multiprocessing as mp
 import os
 import signal
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -54,10 +64,80 @@ class Run:
     limit_violation: float
     wall_s: float
     error: str = ""
+    cpu_s: float = float("nan")  # CPU time of the process for this run (user + system)
+    code: dict | None = None  # code_state() of the code that made the record (None: unknown)
 
     @property
     def ratio(self) -> float:
         return self.pos_err / max(self.dist, 1e-12)
+
+
+# What the closed loop of an episode runs: the package (less what only presents
+# or sweeps results), the shipped robots and tasks, and this script's run_one.
+CLOSED_LOOP_SOURCES = ("evtele", "robots", "tools/validate_robots.py")
+NOT_CLOSED_LOOP = ("evtele/viz", "evtele/cli.py", "evtele/experiments", "evtele/live")
+DYNAMICS_PACKAGES = ("numpy", "numba", "pin", "proxsuite", "example-robot-data", "scipy")
+
+
+def _closed_loop_files(root: Path) -> list[Path]:
+    files = []
+    for src in CLOSED_LOOP_SOURCES:
+        p = root / src
+        cands = [p] if p.is_file() else sorted(p.rglob("*")) if p.is_dir() else []
+        for f in cands:
+            rel = f.relative_to(root).as_posix()
+            if (
+                not f.is_file()
+                or "__pycache__" in f.parts
+                or f.suffix in (".pyc", ".nbi", ".nbc")
+                or any(rel == x or rel.startswith(x + "/") for x in NOT_CLOSED_LOOP)
+            ):
+                continue
+            files.append(f)
+    return files
+
+
+def _package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in DYNAMICS_PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def code_state(root: Path = ROOT) -> dict:
+    """Which code a run is made by: ``{"commit", "dirty", "digest"}``.
+
+    ``digest``: SHA-256 (first 16 hex digits) over the path and bytes of every
+    closed-loop source (``CLOSED_LOOP_SOURCES`` less ``NOT_CLOSED_LOOP``) and
+    the versions of ``DYNAMICS_PACKAGES``; two records with the same digest
+    come from the same closed loop. ``commit``: ``git rev-parse HEAD`` (or
+    ``"unknown"``); ``dirty``: the closed-loop sources differ from it.
+    """
+    h = hashlib.sha256()
+    for f in _closed_loop_files(root):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    h.update(json.dumps(_package_versions(), sort_keys=True).encode())
+
+    def git(*a: str) -> str:
+        try:
+            r = subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return ""
+        return r.stdout.strip() if r.returncode == 0 else ""
+
+    commit = git("rev-parse", "HEAD") or "unknown"
+    dirty = bool(git("status", "--porcelain", "--", *CLOSED_LOOP_SOURCES))
+    return {"commit": commit, "dirty": dirty, "digest": h.hexdigest()[:16]}
+
+
+def same_code(r: Run, state: dict) -> bool:
+    return bool(r.code) and r.code.get("digest") == state["digest"]
 
 
 def shipped_tasks() -> dict[str, Path]:
@@ -90,14 +170,14 @@ def run_one(task, mode: str, duration_s: float, seed: int, tol: float) -> Run:
     if mode == "periodic":
         over["delta_est"] = 0.0
     t = task.with_overrides(**over)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = run_episode(t, seed)
     except Exception as err:  # a failed run is a result here, not the end of the check
         msg = f"{type(err).__name__}: {err}".splitlines()[0][:200]
         return Run(
             task.name, mode, duration_s, seed, False, np.nan, np.nan, np.nan, -1, np.nan,
-            time.perf_counter() - t0, msg,
+            time.perf_counter() - t0, msg, time.process_time() - c0,
         )  # fmt: skip
     A, s = res.arrays, res.summary
     nq = len(task.x0) // 2  # in-scope robots have nq = nv
@@ -109,7 +189,7 @@ def run_one(task, mode: str, duration_s: float, seed: int, tol: float) -> Run:
     return Run(
         task.name, mode, duration_s, seed, ok, pos_err, dist, vel_err,
         int(s.get("replan_failed", 0)), float(s.get("joint_limit_violation", 0.0)),
-        time.perf_counter() - t0,
+        time.perf_counter() - t0, "", time.process_time() - c0,
     )  # fmt: skip
 
 
@@ -118,27 +198,33 @@ def record_path(out: Path, task: str, mode: str, duration_s: float, seed: int) -
 
 
 def write_record(path: Path, r: Run) -> None:
-    """One run, written atomically: a record either exists complete or not at all."""
+    """One run, written atomically: a record either exists complete or not at all.
+
+    The caller sets ``r.code`` (:func:`code_state` of the code that ran it).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(r.__dict__ | {"ratio": r.ratio}, allow_nan=True) + "\n")
     os.replace(tmp, path)
 
 
+def _read(p: Path) -> Run:
+    d = json.loads(p.read_text())
+    d.pop("ratio", None)
+    return Run(**d)
+
+
 def read_records(out: Path) -> list[Run]:
-    runs = []
-    for p in sorted((out / "runs").glob("*.json")):
-        d = json.loads(p.read_text())
-        d.pop("ratio", None)
-        runs.append(Run(**d))
-    return runs
+    """Every record in ``out/runs``; one written before records had ``code`` has ``None``."""
+    return [_read(p) for p in sorted((out / "runs").glob("*.json"))]
 
 
-def _job(args: tuple) -> Run:
+def _job(args: tuple, state: dict) -> Run:
     """One run in a worker process (one thread: the machine is shared)."""
     name, mode, dur, seed, tol, path = args
     task = build_task(name, shipped_tasks())
     r = run_one(task, mode, dur, seed, tol)
+    r.code = state
     write_record(Path(path), r)
     return r
 
@@ -179,7 +265,8 @@ def print_run(r: Run) -> None:
     )
 
 
-def table(runs: list[Run]) -> list[dict]:
+def table(runs: list[Run], state: dict | None = None) -> list[dict]:
+    """One row per task, mode and duration; ``n_other_code``: records not made by ``state``."""
     groups: dict[tuple, list[Run]] = {}
     for r in runs:
         groups.setdefault((r.task, r.mode, r.duration_s), []).append(r)
@@ -200,6 +287,7 @@ def table(runs: list[Run]) -> list[dict]:
                 "replan_failed": sum(max(r.replan_failed, 0) for r in rs),
                 "limit_violation": float(np.nanmax([r.limit_violation for r in rs])),
                 "errors": sorted({r.error for r in rs if r.error}),
+                "n_other_code": sum(not same_code(r, state) for r in rs) if state else 0,
             }
         )
     return rows
@@ -207,11 +295,26 @@ def table(runs: list[Run]) -> list[dict]:
 
 HEADER = (
     "| task | mode | T (s) | runs | failed | start-goal dist (rad) | max pos err (rad) "
-    "| max pos err (% dist) | max vel err (rad/s) | replans failed | limit violation (rad) |"
+    "| max pos err (% dist) | max vel err (rad/s) | replans failed | limit violation (rad) "
+    "| other code |"
 )
 
 
-def markdown(rows: list[dict], missing: list[tuple], seeds: int) -> str:
+def row_line(w: dict) -> str:
+    return (
+        f"| {w['task']} | {w['mode']} | {w['duration_s']:g} | {w['n_runs']} | {w['n_failed']} "
+        f"| {w['dist']:.3g} | {w['max_pos_err']:.3g} | {w['max_ratio_pct']:.1f} "
+        f"| {w['max_vel_err']:.3g} | {w['replan_failed']} | {w['limit_violation']:.3g} "
+        f"| {w['n_other_code'] or ''} |"
+    )
+
+
+def markdown(
+    rows: list[dict], missing: list[tuple], seeds: int, state: dict, current_only: bool = False
+) -> str:
+    n_other = sum(w["n_other_code"] for w in rows)
+    n_all = sum(w["n_runs"] for w in rows)
+    dirty = " plus uncommitted changes to the closed-loop sources" if state["dirty"] else ""
     lines = [
         "# Closed-loop validation of every robot",
         "",
@@ -229,15 +332,27 @@ def markdown(rows: list[dict], missing: list[tuple], seeds: int) -> str:
         "policy applied to the predicted state, except asr_twodof, which gravity does not",
         "load: law (20), the policy applied to the robot's own estimate).",
         "",
+        f"**Code state.** This table was written for the closed-loop code with digest "
+        f"`{state['digest']}` (commit `{state['commit'][:12]}`{dirty}; the digest covers the "
+        "closed-loop sources and the dynamics packages' versions, see "
+        "`code_state` in the script). "
+        + (
+            "Only records made by that code are counted (`--current-only`)."
+            if current_only
+            else (
+                f"{n_all - n_other} of the {n_all} records were made by it; the column "
+                "*other code* counts, per row, the records made by other code (another "
+                "digest, or none recorded): those rows are not evidence for this code."
+                if n_other
+                else f"All {n_all} records were made by it."
+            )
+        ),
+        "",
         HEADER,
-        "|" + "---|" * 11,
+        "|" + "---|" * 12,
     ]
     for w in rows:
-        lines.append(
-            f"| {w['task']} | {w['mode']} | {w['duration_s']:g} | {w['n_runs']} | {w['n_failed']} "
-            f"| {w['dist']:.3g} | {w['max_pos_err']:.3g} | {w['max_ratio_pct']:.1f} "
-            f"| {w['max_vel_err']:.3g} | {w['replan_failed']} | {w['limit_violation']:.3g} |"
-        )
+        lines.append(row_line(w))
     n = sum(w["n_runs"] for w in rows)
     nf = sum(w["n_failed"] for w in rows)
     lines += ["", f"{n} runs, {nf} failed."]
@@ -272,69 +387,88 @@ def main() -> int:
     )
     ap.add_argument("--report", action="store_true", help="only write the table from the records")
     ap.add_argument("--md", help="write the Markdown table here (e.g. docs/ROBOTS.md)")
+    ap.add_argument(
+        "--rerun-other-code",
+        action="store_true",
+        help="run again the runs whose record was made by other code (see code_state)",
+    )
+    ap.add_argument(
+        "--current-only",
+        action="store_true",
+        help="count only records made by the current code (the others count as not run)",
+    )
     args = ap.parse_args()
 
+    state = code_state()
     shipped = shipped_tasks()
     names = args.tasks or (list(shipped) + in_scope())
     jobs = plan(args, names, shipped)
-    todo = [j for j in jobs if args.rerun or not Path(j[-1]).exists()]
+    out = Path(args.out)
+
+    def recorded(j: tuple, current: bool) -> bool:
+        p = Path(j[-1])
+        if not p.exists():
+            return False
+        return not current or same_code(_read(p), state)
+
+    todo = [j for j in jobs if args.rerun or not recorded(j, args.rerun_other_code)]
     t_all = time.perf_counter()
+    print(
+        f"code: digest {state['digest']}, commit {state['commit'][:12]}"
+        + (" (closed-loop sources changed since)" if state["dirty"] else "")
+    )
     if not args.report:
         print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already recorded in {args.out}")
         if args.workers <= 1:
             _init_worker()
             for j in todo:
-                print_run(_job(j))
+                print_run(_job(j, state))
         else:
             ctx = mp.get_context("spawn")
             ex = ProcessPoolExecutor(args.workers, ctx, initializer=_init_worker)
             # SIGTERM (kill PID) ends the workers too: they would go on writing records
             signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
             try:
-                futs = [ex.submit(_job, j) for j in todo]
+                futs = [ex.submit(_job, j, state) for j in todo]
                 for f in as_completed(futs):
                     print_run(f.result())
             finally:
                 for proc in list(getattr(ex, "_processes", {}).values()):
                     proc.terminate()
                 ex.shutdown(wait=False, cancel_futures=True)
-    wanted = {j[-1] for j in jobs}
-    runs = [r for r in read_records(Path(args.out))]
+    order = {p: i for i, p in enumerate(j[-1] for j in jobs)}
     runs = [
         r
-        for r in runs
-        if str(record_path(Path(args.out), r.task, r.mode, r.duration_s, r.seed)) in wanted
+        for r in read_records(out)
+        if str(record_path(out, r.task, r.mode, r.duration_s, r.seed)) in order
+        and (same_code(r, state) or not args.current_only)
     ]
-    order = {p: i for i, p in enumerate(j[-1] for j in jobs)}
-    runs.sort(
-        key=lambda r: order[str(record_path(Path(args.out), r.task, r.mode, r.duration_s, r.seed))]
-    )
-    missing = [j for j in jobs if not Path(j[-1]).exists()]
-    rows = table(runs)
+    runs.sort(key=lambda r: order[str(record_path(out, r.task, r.mode, r.duration_s, r.seed))])
+    missing = [j for j in jobs if not recorded(j, args.current_only)]
+    rows = table(runs, state)
     print()
     print(HEADER)
     for w in rows:
-        print(
-            f"| {w['task']} | {w['mode']} | {w['duration_s']:g} | {w['n_runs']} | {w['n_failed']} "
-            f"| {w['dist']:.3g} | {w['max_pos_err']:.3g} | {w['max_ratio_pct']:.1f} "
-            f"| {w['max_vel_err']:.3g} | {w['replan_failed']} | {w['limit_violation']:.3g} |"
-            + (f" {w['errors']}" if w["errors"] else "")
-        )
+        print(row_line(w) + (f" {w['errors']}" if w["errors"] else ""))
     if args.md:
-        Path(args.md).write_text(markdown(rows, missing, args.seeds))
+        Path(args.md).write_text(markdown(rows, missing, args.seeds, state, args.current_only))
     n_fail = sum(not r.ok for r in runs)
+    n_other = sum(not same_code(r, state) for r in runs)
     print(
         json.dumps(
             {
                 "n_runs": len(runs),
                 "n_failed": n_fail,
                 "n_not_run": len(missing),
+                "n_other_code": n_other,
+                "code_digest": state["digest"],
+                "commit": state["commit"],
                 "failed": sorted({f"{r.task}/{r.mode}/{r.duration_s:g}" for r in runs if not r.ok}),
                 "wall_s": round(time.perf_counter() - t_all, 1),
             }
         )
     )
-    return 0 if n_fail == 0 and not missing else 1
+    return 0 if n_fail == 0 and not missing and not n_other else 1
 
 
 if __name__ == "__main__":
