@@ -73,7 +73,7 @@ def test_code_state_digest_covers_the_closed_loop_sources_only(validate, tmp_pat
         "evtele/control/ilqg.py": "x = 1\n",
         "evtele/viz/scene.py": "y = 1\n",
         "robots/arm/reach.toml": "a = 1\n",
-        "tools/validate_robots.py": "z = 1\n",
+        "tools/bench_control.py": "z = 1\n",
     }
     for rel, text in files.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -81,6 +81,7 @@ def test_code_state_digest_covers_the_closed_loop_sources_only(validate, tmp_pat
     d0 = validate.code_state(tmp_path)
     assert d0["commit"] == "unknown" and len(d0["digest"]) == 16
     (tmp_path / "evtele/viz/scene.py").write_text("y = 2\n")  # display code: same closed loop
+    (tmp_path / "tools/bench_control.py").write_text("z = 2\n")
     (tmp_path / "evtele/control/__pycache__").mkdir()
     (tmp_path / "evtele/control/__pycache__/ilqg.nbi").write_bytes(b"\0")
     assert validate.code_state(tmp_path)["digest"] == d0["digest"]

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import inspect
 import json
 import multiprocessing as mp
 import os
@@ -73,8 +74,10 @@ class Run:
 
 
 # What the closed loop of an episode runs: the package (less what only presents
-# or sweeps results), the shipped robots and tasks, and this script's run_one.
-CLOSED_LOOP_SOURCES = ("evtele", "robots", "tools/validate_robots.py")
+# or sweeps results), the shipped robots and tasks; and of this script the
+# functions that build and run a task (the report code can change freely).
+CLOSED_LOOP_SOURCES = ("evtele", "robots")
+CLOSED_LOOP_FUNCTIONS = ("build_task", "run_one")
 NOT_CLOSED_LOOP = ("evtele/viz", "evtele/cli.py", "evtele/experiments", "evtele/live")
 DYNAMICS_PACKAGES = ("numpy", "numba", "pin", "proxsuite", "example-robot-data", "scipy")
 
@@ -113,8 +116,9 @@ def code_state(root: Path = ROOT) -> dict:
     """Which code a run is made by: ``{"commit", "dirty", "digest"}``.
 
     ``digest``: SHA-256 (first 16 hex digits) over the path and bytes of every
-    closed-loop source (``CLOSED_LOOP_SOURCES`` less ``NOT_CLOSED_LOOP``) and
-    the versions of ``DYNAMICS_PACKAGES``; two records with the same digest
+    closed-loop source (``CLOSED_LOOP_SOURCES`` less ``NOT_CLOSED_LOOP``), the
+    source of this script's ``CLOSED_LOOP_FUNCTIONS`` and the versions of
+    ``DYNAMICS_PACKAGES``; two records with the same digest
     come from the same closed loop. ``commit``: ``git rev-parse HEAD`` (or
     ``"unknown"``); ``dirty``: the closed-loop sources differ from it.
     """
@@ -122,6 +126,8 @@ def code_state(root: Path = ROOT) -> dict:
     for f in _closed_loop_files(root):
         h.update(f.relative_to(root).as_posix().encode() + b"\0")
         h.update(hashlib.sha256(f.read_bytes()).digest())
+    for name in CLOSED_LOOP_FUNCTIONS:
+        h.update(inspect.getsource(globals()[name]).encode())
     h.update(json.dumps(_package_versions(), sort_keys=True).encode())
 
     def git(*a: str) -> str:
@@ -248,10 +254,28 @@ def plan(args, names: list[str], shipped: dict[str, Path]) -> list[tuple]:
                 for seed in range(args.seeds):
                     path = record_path(Path(args.out), task.name, mode, dur, seed)
                     dest.append((name, mode, dur, seed, args.tol, str(path)))
-    if args.seed_major:  # every task gets seed 0, then seed 1, ...: a cut-off run covers them all
-        jobs_short.sort(key=lambda j: j[3])
-        jobs_long.sort(key=lambda j: j[3])
+    cost = _recorded_cost(Path(args.out)) if args.cheap_first else {}
+
+    def key(j: tuple) -> tuple:
+        return (j[3] if args.seed_major else 0, cost.get(j[0], np.inf) if cost else 0)
+
+    if args.seed_major or args.cheap_first:  # sorted() is stable: otherwise the plan's order
+        jobs_short.sort(key=key)
+        jobs_long.sort(key=key)
     return jobs_short + jobs_long
+
+
+def _recorded_cost(out: Path) -> dict[str, float]:
+    """Median seconds of the recorded runs per task (CPU if recorded, else wall), by robot name
+    and by task name; what ``--cheap-first`` orders by (unrecorded tasks last)."""
+    per: dict[str, list[float]] = {}
+    for r in read_records(out) if (out / "runs").is_dir() else []:
+        c = r.cpu_s if np.isfinite(r.cpu_s) else r.wall_s
+        per.setdefault(r.task, []).append(c / max(r.duration_s, 1e-9))
+    cost = {task: float(np.median(v)) for task, v in per.items()}
+    for task, c in list(cost.items()):
+        cost.setdefault(task.removesuffix("-default-reach"), c)
+    return cost
 
 
 def print_run(r: Run) -> None:
@@ -384,6 +408,11 @@ def main() -> int:
     ap.add_argument("--rerun", action="store_true", help="run again runs already recorded")
     ap.add_argument(
         "--seed-major", action="store_true", help="run seed 0 of every task first, then seed 1..."
+    )
+    ap.add_argument(
+        "--cheap-first",
+        action="store_true",
+        help="run the tasks whose recorded runs cost least per second first",
     )
     ap.add_argument("--report", action="store_true", help="only write the table from the records")
     ap.add_argument("--md", help="write the Markdown table here (e.g. docs/ROBOTS.md)")
