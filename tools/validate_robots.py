@@ -312,6 +312,7 @@ def table(runs: list[Run], state: dict | None = None) -> list[dict]:
                 "limit_violation": float(np.nanmax([r.limit_violation for r in rs])),
                 "errors": sorted({r.error for r in rs if r.error}),
                 "n_other_code": sum(not same_code(r, state) for r in rs) if state else 0,
+                "cpu_s_median": _median([r.cpu_s for r in rs]),
             }
         )
     return rows
@@ -320,15 +321,23 @@ def table(runs: list[Run], state: dict | None = None) -> list[dict]:
 HEADER = (
     "| task | mode | T (s) | runs | failed | start-goal dist (rad) | max pos err (rad) "
     "| max pos err (% dist) | max vel err (rad/s) | replans failed | limit violation (rad) "
-    "| other code |"
+    "| CPU s per run (median) | other code |"
 )
 
 
+def _median(values: list[float]) -> float:
+    """Median of the finite values (records written before ``cpu_s`` have NaN), else NaN."""
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
 def row_line(w: dict) -> str:
+    cpu = f"{w['cpu_s_median']:.1f}" if np.isfinite(w["cpu_s_median"]) else ""
     return (
         f"| {w['task']} | {w['mode']} | {w['duration_s']:g} | {w['n_runs']} | {w['n_failed']} "
         f"| {w['dist']:.3g} | {w['max_pos_err']:.3g} | {w['max_ratio_pct']:.1f} "
         f"| {w['max_vel_err']:.3g} | {w['replan_failed']} | {w['limit_violation']:.3g} "
+        f"| {cpu} "
         f"| {w['n_other_code'] or ''} |"
     )
 
@@ -354,7 +363,9 @@ def markdown(
         "joints) at the end of the run. The tasks are the shipped `robots/*/*.toml` and each",
         "in-scope robot's default task (`evtele.sim.task.default_task`; law (19), the",
         "policy applied to the predicted state, except asr_twodof, which gravity does not",
-        "load: law (20), the policy applied to the robot's own estimate).",
+        "load: law (20), the policy applied to the robot's own estimate). *CPU s per run* is",
+        "the median CPU time (user + system, one thread) of a run, over the records that",
+        "have it (records from before it was recorded have none).",
         "",
         f"**Code state.** This table was written for the closed-loop code with digest "
         f"`{state['digest']}` (commit `{state['commit'][:12]}`{dirty}; the digest covers the "
@@ -366,14 +377,15 @@ def markdown(
             else (
                 f"{n_all - n_other} of the {n_all} records were made by it; the column "
                 "*other code* counts, per row, the records made by other code (another "
-                "digest, or none recorded): those rows are not evidence for this code."
+                "digest, or none recorded): those rows are not evidence for this code "
+                "(`--rerun-other-code` runs them again)."
                 if n_other
                 else f"All {n_all} records were made by it."
             )
         ),
         "",
         HEADER,
-        "|" + "---|" * 12,
+        "|" + "---|" * 13,
     ]
     for w in rows:
         lines.append(row_line(w))
