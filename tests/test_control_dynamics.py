@@ -94,6 +94,8 @@ def test_table_kernel_rollouts_equal_the_per_array_kernels_bit_for_bit(name) -> 
     xs0, us0 = np.zeros((T + 1, nx)), np.zeros((T, nu))
     assert td._table(xs0, us0, F, r, None, None, None, 0.0) is not None
     assert td._table(xs0, us0, F_f, r, None, None, None, 0.0) is None
+    xs0.setflags(write=False)  # an output the kernel would write through its address
+    assert td._table(xs0, us0, F, r, None, None, None, 0.0) is None
 
     def run(Fm, jac, with_gaps):
         xs, us = np.zeros((T + 1, nx)), np.zeros((T, nu))

@@ -159,25 +159,32 @@ class TrajectoryDynamics:
         """The table of :func:`~evtele.control._kernels.euler_knot` for one rollout.
 
         ``None`` when an array is not C-contiguous float64 of at least the
-        needed rows (the caller then uses the per-array kernels). The table
+        needed rows, or an output is read-only (the caller then uses the
+        per-array kernels). The table
         holds raw addresses: it is valid while the caller holds the arrays,
         i.e. during the one rollout it is built for.
         """
         T, nx, nu = us.shape[0], self.nx, self.nu
         jac = Fx is not None and Fu is not None
-        arrays: list[tuple[np.ndarray, tuple[int, ...]]] = [(xs, (T + 1, nx)), (us, (T, nu))]
+        # (array, rows needed, shape of a row, written by the kernel)
+        arrays: list[tuple[np.ndarray, int, tuple[int, ...], bool]] = [
+            (xs, T + 1, (nx,), True),
+            (us, T, (nu,), True),
+        ]
         if F is not None and r is not None:
-            arrays += [(F, (T, nu, nx)), (r, (T, nu))]
+            arrays += [(F, T, (nu, nx), False), (r, T, (nu,), False)]
         if jac:
-            arrays += [(Fx, (T, nx, nx)), (Fu, (T, nx, nu))]
+            arrays += [(Fx, T, (nx, nx), True), (Fu, T, (nx, nu), True)]  # type: ignore[list-item]
         if gaps is not None:
-            arrays.append((gaps, (T + 1, nx)))
-        for a, shape in arrays:
+            arrays.append((gaps, T + 1, (nx,), False))
+        for a, rows, row, written in arrays:
             if (
                 a.dtype != np.float64
                 or not a.flags.c_contiguous
-                or a.shape[1:] != shape[1:]
-                or a.shape[0] < shape[0]
+                or a.shape[1:] != row
+                or a.shape[0] < rows
+                # the kernel writes through addresses, which bypasses numpy's read-only flag
+                or (written and not a.flags.writeable)
             ):
                 return None
         if self._tab_const is None:
