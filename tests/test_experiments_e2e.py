@@ -74,8 +74,15 @@ def _start_sweep(out: Path) -> subprocess.Popen:
         str(out),
         "--no-progress",
     ]
+    # SIGINT as at a terminal even when the suite itself runs in the background (a shell
+    # starts background jobs with SIGINT ignored, and Python then keeps ignoring it)
     return subprocess.Popen(
-        argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        argv,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 
