@@ -112,7 +112,11 @@ def test_server_ends_when_its_parent_is_killed(sig: signal.Signals) -> None:
         while not _gone(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert _gone(pid), f"meshcat server {pid} outlived its parent"
-        assert not _listening(port)
+        # the thread that saw the parent go exits the whole group, and the main thread can
+        # show as a zombie while the others still hold the sockets: wait for the port too
+        while _listening(port) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _listening(port), f"port {port} still served after the server exited"
     finally:
         if parent.poll() is None:
             parent.kill()
