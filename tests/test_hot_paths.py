@@ -156,3 +156,23 @@ def test_auto_selects_the_same_with_lazy_and_eager_previews() -> None:
             sel = PolicySelector("auto", tol).select(msg, codec, cost, 1.0)
             picks.append((sel.encoding, sel.J, sel.candidates, seen, sel.msg.body))
         assert picks[0] == picks[1], tol
+
+
+def test_the_rollout_caches_free_a_robot_with_its_last_reference() -> None:
+    """The per-robot rollout workspace and J_pi's memo must not keep a robot alive: a sweep
+    worker builds a new robot (meshes included) for every episode, and a robot kept by a
+    cache leaked about 57 MB per UR5 episode until the worker ran out of memory."""
+    import gc
+    import weakref
+
+    from evtele.control.dynamics import trajectory_dynamics
+
+    robot, cost, F, r = _setup()
+    x = np.array([0.1, 0.2, 0.0, 0.0])
+    assert np.isfinite(policy_cost(AffinePolicy(0, F, r), robot, cost, 0, x, 50))
+    td = trajectory_dynamics(robot)
+    assert trajectory_dynamics(robot) is td  # cached while the robot lives
+    gone = weakref.ref(robot)
+    del robot, td
+    gc.collect()
+    assert gone() is None, "a cache still holds the robot"

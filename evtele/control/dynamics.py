@@ -74,7 +74,10 @@ class TrajectoryDynamics:
     """
 
     def __init__(self, robot: DynamicsModel) -> None:
-        self.robot = robot
+        # a weak reference: trajectory_dynamics() caches this object in a dictionary keyed
+        # weakly by ``robot``, and a strong one here would keep every robot (and its meshes)
+        # of every episode alive for the life of the process
+        self.robot = weakref.proxy(robot)
         self.nx = int(robot.nx)
         self.nu = int(robot.nu)
         self.dt = float(robot.ts_s)
