@@ -120,9 +120,7 @@ class JointFriction:
             raise DimensionError(
                 f"friction: viscous {b.shape} and coulomb {c.shape} must be vectors of one size"
             )
-        if not (np.all(np.isfinite(b)) and np.all(b >= 0) and np.all(np.isfinite(c))):
-            raise RobotLoadError("friction: viscous and coulomb must be finite and >= 0")
-        if np.any(c < 0):
+        if not all(np.all(np.isfinite(a) & (a >= 0)) for a in (b, c)):
             raise RobotLoadError("friction: viscous and coulomb must be finite and >= 0")
         vs = float(self.smoothing_velocity)
         if not (vs > 0 and math.isfinite(vs)):

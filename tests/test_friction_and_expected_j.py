@@ -139,3 +139,18 @@ def test_the_trigger_compares_expected_costs_with_j_pi_sigma_points() -> None:
     assert len(d_nom) == 3 and np.isinf(d_nom[0]) and np.isinf(d_exp[0])
     assert np.all(np.isfinite(d_exp[1:])) and np.all(d_exp[1:] != d_nom[1:])
     np.testing.assert_array_equal(expected.arrays["J_new"][1:] != nominal.arrays["J_new"][1:], True)
+
+
+@pytest.mark.parametrize(
+    "viscous, coulomb",
+    [
+        ([-0.1, 0.0], [0.0, 0.0]),
+        ([0.0, 0.0], [0.0, -0.1]),
+        ([np.nan, 0.0], [0.0, 0.0]),
+        ([0.0, 0.0], [np.inf, 0.0]),
+    ],
+)
+def test_friction_refuses_negative_or_non_finite_coefficients(viscous, coulomb) -> None:
+    with pytest.raises(RobotLoadError, match="finite and >= 0"):
+        JointFriction(np.array(viscous), np.array(coulomb))
+    JointFriction(np.abs(np.nan_to_num(viscous, posinf=1.0)), np.zeros(2))  # a good one is taken

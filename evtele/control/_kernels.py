@@ -168,12 +168,7 @@ def euler_knot(t, tab):  # pragma: no cover - compiled
     lohi = carray(_f64_ptr(tab[TAB_LOHI]), (2, nu))
     ddq = carray(_f64_ptr(tab[TAB_DDQ]), nv)
     if tab[TAB_FX] != 0:
-        da_dq = carray(_f64_ptr(tab[TAB_DQ]), (nv, nx - nv))
-        da_dv = carray(_f64_ptr(tab[TAB_DV]), (nv, nv))
-        minv = carray(_f64_ptr(tab[TAB_MINV]), (nv, nv))
-        Fx = carray(_f64_ptr(tab[TAB_FX]), (T, nx, nx))
-        Fu = carray(_f64_ptr(tab[TAB_FU]), (T, nx, nu))
-        euler_jacobians(t, dt, da_dq, da_dv, minv, Fx, Fu)
+        euler_knot_jac(t, tab)
     if tab[TAB_GAPS] != 0:
         gaps = carray(_f64_ptr(tab[TAB_GAPS]), (T + 1, nx))
         euler_post_gap(t, xs, us, F, r, lohi, dt, clip, ddq, gaps, c)

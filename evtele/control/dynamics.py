@@ -253,16 +253,10 @@ class TrajectoryDynamics:
         tab = self._table(xs, us, F, r, Fx, Fu, None, 0.0)
         if tab is not None:
             knot = _entry_point(kern.euler_knot)
-            if Fx is None or Fu is None:
-                aba = pin.aba
-                for t in range(T):
-                    aba(m, d, qv[t], vv[t], uv[t])
-                    knot(t, tab)
-            else:
-                cad = pin.computeABADerivatives
-                for t in range(T):
-                    cad(m, d, qv[t], vv[t], uv[t])
-                    knot(t, tab)
+            step = pin.aba if Fx is None or Fu is None else pin.computeABADerivatives
+            for t in range(T):
+                step(m, d, qv[t], vv[t], uv[t])
+                knot(t, tab)
             return bool(np.all(np.isfinite(xs[T])))
         ddq = self._ddq
         if Fx is None or Fu is None:
