@@ -114,12 +114,44 @@ def test_compact_segments_are_the_designed_tails_encoded_around_their_nominal_st
     assert dec.J_exec == pytest.approx(_J(op, _runs(op, op.timeline, 0), 0, x0), rel=1e-12)
 
 
-@pytest.mark.parametrize("encoding", ["knots16", "auto"])
-def test_a_later_decision_compares_the_compact_candidate_with_what_the_robot_runs(encoding):
+WHOLE = LinkSettings("timed", latency_s=0.02)  # lossless: whole policies, no segments
+
+#: Found by these tests, reported, not fixed here (issue 14 does not change evtele/): the
+#: what-if timeline of a decision adds the new parts with origin ``k``, but the operator
+#: records a whole policy under ``PolicyMsg.origin_step``, its ``k0``; the policy in force
+#: (origin = its own k0 > k) then outranks the candidate, which never takes effect in the
+#: what-if: J_new == J_old and d_ctrl = 0 at every decision after the first, on a timed
+#: link that sends whole policies (lossless, no segments).
+WHOLE_POLICY_TRIAL_BUG = pytest.mark.xfail(
+    strict=True,
+    reason="OperatorNode.decide/_compact: what-if parts of a whole policy added with origin "
+    "k, recorded with origin k0: d_ctrl = 0 after the first decision (reported)",
+)
+
+
+@pytest.mark.parametrize(
+    "link,encoding,u_max",
+    [
+        (SEGMENTS, "knots16", None),
+        (SEGMENTS, "auto", None),
+        # the full policy from k_valid on, inputs at their limits
+        (SEGMENTS, "full", (1.0, 1.0)),
+        pytest.param(WHOLE, "full", (1.0, 1.0), marks=WHOLE_POLICY_TRIAL_BUG),
+        pytest.param(WHOLE, "knots16", None, marks=WHOLE_POLICY_TRIAL_BUG),
+    ],
+    ids=[
+        "segments-knots16",
+        "segments-auto",
+        "segments-full-saturated",
+        "whole-full-saturated",
+        "whole-knots16",
+    ],
+)
+def test_a_later_decision_compares_the_candidate_with_what_the_robot_runs(link, encoding, u_max):
     """At decisions after the first (the timeline already holds a policy), d_ctrl (17) is
-    |J(what the robot runs once the new segments are in) - J(what it runs now)|: with
+    |J(what the robot runs once the new parts are in) - J(what it runs now)|: with
     delta_ctrl = 0 every decision sends, so the first is J_exec."""
-    op = _operator(SEGMENTS, policy_encoding=encoding, delta_ctrl=0.0)
+    op = _operator(link, policy_encoding=encoding, delta_ctrl=0.0, u_max=u_max)
     checked = 0
     for k in range(16):
         before = op.timeline.copy()
@@ -132,7 +164,9 @@ def test_a_later_decision_compares_the_compact_candidate_with_what_the_robot_run
         J_old = _J(op, _runs(op, before, k), k, x)
         J_now = _J(op, _runs(op, op.timeline, k), k, x)
         assert dec.J_exec == pytest.approx(J_now, rel=1e-12)
-        assert dec.d_trigger == pytest.approx(abs(J_now - J_old), rel=1e-9)
+        # the full candidate is the designed policy, the robot runs its float32 image
+        rel = 1e-6 if encoding == "full" else 1e-9
+        assert dec.d_trigger == pytest.approx(abs(J_now - J_old), rel=rel)
         assert dec.d_trigger > 0
         checked += 1
     assert checked == 3
@@ -161,15 +195,14 @@ class _Spy:
         return sel
 
 
-WHOLE = LinkSettings("timed", latency_s=0.02)  # lossless: whole policies, no segments
-
-
 @pytest.mark.parametrize(
     "link,over",
     [
         (SEGMENTS, {"policy_encoding": "knots16"}),
         # whole policies that take effect after the decision, inputs at their limits
-        (WHOLE, {"policy_encoding": "auto", "u_max": (1.0, 1.0)}),
+        pytest.param(
+            WHOLE, {"policy_encoding": "auto", "u_max": (1.0, 1.0)}, marks=WHOLE_POLICY_TRIAL_BUG
+        ),
     ],
     ids=["segments", "whole-saturated"],
 )
@@ -183,10 +216,10 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
     op.selector = spy
     S = op.segment_steps or 10**6
     checked = 0
-    for k in range(6):
+    for k in range(11):
         before = op.timeline.copy()
         spy.calls.clear()
-        st = op.step(k, (), decide=k in (0, 5))
+        st = op.step(k, (), decide=k in (0, 5, 10))
         dec = st.decision
         if dec is None:
             continue
@@ -198,7 +231,8 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
         def J_with(parts, k=k, before=before, x=x) -> float:
             trial = before.copy()
             for p in parts:
-                trial.add(k, p.k0, p.k0, p)
+                # under the origin the operator records it with (PolicyMsg.origin_step)
+                trial.add(k if op.segment_steps else p.k0, p.k0, p.k0, p)
             return _J(op, _runs(op, trial, k), k, x)
 
         J_full = J_with(tails)
@@ -218,7 +252,7 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
         assert dec.J_exec == pytest.approx(J_with(chosen), rel=1e-12)
         assert dec.encoding == ",".join(dict.fromkeys(c[5] for c in spy.calls))
         checked += 1
-    assert checked == 2
+    assert checked == 3
 
 
 # ------------------------------------------------------------ policy receipts
