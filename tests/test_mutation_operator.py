@@ -367,3 +367,39 @@ def test_an_operator_without_its_links_codec_encodes_with_the_default_one():
     sent = [m for m in op.step(0, (), decide=True).outbox if isinstance(m, PolicyMsg)]
     bare_sent = [m for m in bare.step(0, (), decide=True).outbox if isinstance(m, PolicyMsg)]
     assert [m.body for m in bare_sent] == [m.body for m in sent] and len(sent) == 7
+
+
+# ------------------------------------------------------------ the decision's record
+def test_a_decision_reports_the_solvers_iterations():
+    op = _operator(policy_encoding="full")
+    dec = op.step(0, (), decide=True).decision
+    assert dec.iterations == op.controller.last_result.iterations > 1
+    assert not dec.replan_failed and dec.k_valid == 0 and dec.encoding == "full"
+
+
+def test_a_failed_replan_keeps_the_robots_policy_and_sends_nothing(monkeypatch):
+    """Every recovery step of the replan at 5 fails: the operator keeps the policy the
+    robot has, sends nothing, and reports J of that policy as both J_new and J_exec."""
+    from evtele.control.ilqg import ILQGSolver
+    from evtele.errors import SolverError
+
+    op = _operator(policy_encoding="full")
+    op.step(0, (), decide=True)
+    for k in range(1, 5):
+        op.step(k)
+    kept = op.policy
+
+    def fail(self, *a, **kw):
+        raise SolverError("injected failure")
+
+    monkeypatch.setattr(ILQGSolver, "solve", fail)
+    st = op.step(5, (), decide=True)
+    dec = st.decision
+    assert dec.replan_failed and op.controller.last_result.replan_failed
+    assert not dec.gamma and dec.bytes_sent == 0 and dec.k_valid == -1
+    assert not [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert op.policy is kept and len(op.timeline) == 1
+    J = _J(op, kept, 5, st.p_check.mean)
+    assert dec.J_new == dec.J_exec == pytest.approx(J, rel=1e-12)
+    assert (dec.d_trigger, dec.d_after) == (0.0, 0.0)
+    assert dec.iterations == int(op.controller.last_result.iterations)
