@@ -226,7 +226,8 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
         x = st.p_check.mean
         xs = np.asarray(op.controller.last_result.xs)
         tails = _designed_tails(op, k, dec.k_valid, S)
-        assert dec.k_valid > k and len(spy.calls) == len(tails)
+        assert dec.k_valid >= k and len(spy.calls) == len(tails)
+        assert (dec.k_valid > k) == (link is not None)
 
         def J_with(parts, k=k, before=before, x=x) -> float:
             trial = before.copy()
@@ -377,17 +378,19 @@ def test_a_decision_reports_the_solvers_iterations():
     assert not dec.replan_failed and dec.k_valid == 0 and dec.encoding == "full"
 
 
-def test_a_failed_replan_keeps_the_robots_policy_and_sends_nothing(monkeypatch):
+@pytest.mark.parametrize("link", [None, SEGMENTS], ids=["ideal", "segments"])
+def test_a_failed_replan_keeps_the_robots_policy_and_sends_nothing(monkeypatch, link):
     """Every recovery step of the replan at 5 fails: the operator keeps the policy the
-    robot has, sends nothing, and reports J of that policy as both J_new and J_exec."""
+    robot has, sends nothing, and reports J of what the robot runs as J_new and J_exec."""
     from evtele.control.ilqg import ILQGSolver
     from evtele.errors import SolverError
 
-    op = _operator(policy_encoding="full")
+    op = _operator(link, policy_encoding="full")
     op.step(0, (), decide=True)
     for k in range(1, 5):
         op.step(k)
-    kept = op.policy
+    n_parts = len(op.timeline)
+    before = op.timeline.copy()
 
     def fail(self, *a, **kw):
         raise SolverError("injected failure")
@@ -398,8 +401,26 @@ def test_a_failed_replan_keeps_the_robots_policy_and_sends_nothing(monkeypatch):
     assert dec.replan_failed and op.controller.last_result.replan_failed
     assert not dec.gamma and dec.bytes_sent == 0 and dec.k_valid == -1
     assert not [m for m in st.outbox if isinstance(m, PolicyMsg)]
-    assert op.policy is kept and len(op.timeline) == 1
-    J = _J(op, kept, 5, st.p_check.mean)
+    assert len(op.timeline) == n_parts
+    J = _J(op, _runs(op, before, 5), 5, st.p_check.mean)
     assert dec.J_new == dec.J_exec == pytest.approx(J, rel=1e-12)
     assert (dec.d_trigger, dec.d_after) == (0.0, 0.0)
     assert dec.iterations == int(op.controller.last_result.iterations)
+
+
+def test_a_failed_first_design_sends_the_controllers_fallback(monkeypatch):
+    """With no policy on the robot yet, a failed design is not kept back: the operator
+    sends the controller's fallback (a gravity-holding policy) so the robot has one."""
+    from evtele.control.ilqg import ILQGSolver
+    from evtele.errors import SolverError
+
+    def fail(self, *a, **kw):
+        raise SolverError("injected failure")
+
+    monkeypatch.setattr(ILQGSolver, "solve", fail)
+    op = _operator(policy_encoding="full")
+    st = op.step(0, (), decide=True)
+    dec = st.decision
+    assert dec.replan_failed and dec.gamma and dec.bytes_sent > 0
+    (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert len(op.timeline) == 1 and msg.k0 == 0
