@@ -195,18 +195,23 @@ class _Spy:
         return sel
 
 
+_SATURATED = {"policy_encoding": "auto", "u_max": (1.0, 1.0)}
+
+
 @pytest.mark.parametrize(
-    "link,over",
+    "link,over,decisions",
     [
-        (SEGMENTS, {"policy_encoding": "knots16"}),
-        # whole policies that take effect after the decision, inputs at their limits
-        pytest.param(
-            WHOLE, {"policy_encoding": "auto", "u_max": (1.0, 1.0)}, marks=WHOLE_POLICY_TRIAL_BUG
-        ),
+        (SEGMENTS, {"policy_encoding": "knots16"}, (0, 5, 10)),
+        # whole policies that take effect after the decision, inputs at their limits: the
+        # first decision (an empty timeline), then later ones
+        (WHOLE, _SATURATED, (0,)),
+        pytest.param(WHOLE, _SATURATED, (0, 5, 10), marks=WHOLE_POLICY_TRIAL_BUG),
     ],
-    ids=["segments", "whole-saturated"],
+    ids=["segments", "whole-saturated-first", "whole-saturated"],
 )
-def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(link, over):
+def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(
+    link, over, decisions
+):
     """For part i the selector gets the full part (with its nominal states) and a cost
     whose value for a candidate is J of the run with the parts chosen before it, the
     candidate, and the full parts after it, on the timeline already there (none at the
@@ -216,10 +221,10 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
     op.selector = spy
     S = op.segment_steps or 10**6
     checked = 0
-    for k in range(11):
+    for k in range(max(decisions) + 1):
         before = op.timeline.copy()
         spy.calls.clear()
-        st = op.step(k, (), decide=k in (0, 5, 10))
+        st = op.step(k, (), decide=k in decisions)
         dec = st.decision
         if dec is None:
             continue
@@ -253,7 +258,7 @@ def test_the_selector_is_asked_each_part_with_the_cost_of_the_robots_whole_run(l
         assert dec.J_exec == pytest.approx(J_with(chosen), rel=1e-12)
         assert dec.encoding == ",".join(dict.fromkeys(c[5] for c in spy.calls))
         checked += 1
-    assert checked == 3
+    assert checked == len(decisions)
 
 
 # ------------------------------------------------------------ policy receipts
