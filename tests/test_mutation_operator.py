@@ -404,7 +404,7 @@ def test_a_failed_replan_keeps_the_robots_policy_and_sends_nothing(monkeypatch, 
     st = op.step(5, (), decide=True)
     dec = st.decision
     assert dec.replan_failed and op.controller.last_result.replan_failed
-    assert not dec.gamma and dec.bytes_sent == 0 and dec.k_valid == -1
+    assert dec.k == 5 and dec.gamma is False and dec.bytes_sent == 0 and dec.k_valid == -1
     assert not [m for m in st.outbox if isinstance(m, PolicyMsg)]
     assert len(op.timeline) == n_parts
     J = _J(op, _runs(op, before, 5), 5, st.p_check.mean)
@@ -429,3 +429,21 @@ def test_a_failed_first_design_sends_the_controllers_fallback(monkeypatch):
     assert dec.replan_failed and dec.gamma and dec.bytes_sent > 0
     (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
     assert len(op.timeline) == 1 and msg.k0 == 0
+
+
+@pytest.mark.parametrize("link", [WHOLE, SEGMENTS], ids=["whole", "segments"])
+def test_a_policy_that_could_only_take_effect_after_the_horizon_is_not_sent(link):
+    """Near the end the link's lead carries k_valid past the horizon: nothing to send, even
+    with delta_ctrl = 0; the decision reports J of what the robot runs."""
+    op = _operator(link, policy_encoding="full", delta_ctrl=0.0)
+    op.step(0, (), decide=True)
+    k = op.k_end - 3
+    _run_to(op, 1, k)
+    before = op.timeline.copy()
+    st = op.step(k, (), decide=True)
+    dec = st.decision
+    assert dec.gamma is False and dec.bytes_sent == 0 and dec.k_valid == -1
+    assert not [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    J_old = _J(op, _runs(op, before, k), k, st.p_check.mean)
+    assert dec.J_exec == pytest.approx(J_old, rel=1e-12)
+    assert dec.J_new == pytest.approx(J_old, rel=1e-12) and dec.d_trigger == 0.0
