@@ -54,10 +54,14 @@ def _designed_tails(op, k: int, k_valid: int, S: int) -> list[AffinePolicy]:
 
 
 # ------------------------------------------------------------ j_pi = "sigma_points"
-def test_with_sigma_points_the_trigger_compares_expected_costs_over_the_predicted_belief():
+@pytest.mark.parametrize("encoding", ["full", "knots16"])
+def test_with_sigma_points_the_trigger_compares_expected_costs_over_the_predicted_belief(
+    encoding,
+):
     """``j_pi = "sigma_points"``: J_new and J_old are means of J over the 2 nx sigma points
-    of the predicted belief, and d_ctrl (17) is their difference, not the nominal one."""
-    op = _operator(j_pi="sigma_points", policy_encoding="full")
+    of the predicted belief, and d_ctrl (17) is their difference, not the nominal one; J_new
+    is that of the policy as it would be sent (compact: decoded)."""
+    op = _operator(j_pi="sigma_points", policy_encoding=encoding)
     assert op.j_pi == "sigma_points"
     assert op.step(0, (), decide=True).decision.gamma  # the first decision sends
     for k in range(1, 5):
@@ -67,6 +71,10 @@ def test_with_sigma_points_the_trigger_compares_expected_costs_over_the_predicte
     dec = st.decision
     assert dec is not None and not dec.gamma  # the belief barely moved: nothing sent
     new = op.controller.last_result.policy
+    if encoding != "full":  # what the robot would run: the decoded compact message
+        xs = np.asarray(op.controller.last_result.xs)[: new.horizon]
+        sent = Codec().preview(policy_msg(new, x_ref=xs), make_encoding(encoding))
+        new = policy_from_wire(sent, op.u_min, op.u_max)
     pts = st.p_check.sigma_points()
     assert pts.shape == (8, 4)
 
