@@ -92,7 +92,9 @@ def test_with_sigma_points_the_trigger_compares_expected_costs_over_the_predicte
 
 
 # ------------------------------------------------------------ compact segments, timed link
-@pytest.mark.parametrize("encoding,S", [("knots16", 10), ("knots8z", 10), ("knots16", 1)])
+@pytest.mark.parametrize(
+    "encoding,S", [("knots16", 10), ("knots8z", 10), ("knots16", 1), ("full", 1)]
+)
 def test_compact_segments_are_the_designed_tails_encoded_around_their_nominal_states(encoding, S):
     """On a timed link with S-step segments, the first decision sends the designed
     policy from k_valid on, cut every S steps, each segment encoded with the chosen
