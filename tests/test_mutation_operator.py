@@ -126,17 +126,11 @@ def test_compact_segments_are_the_designed_tails_encoded_around_their_nominal_st
 
 WHOLE = LinkSettings("timed", latency_s=0.02)  # lossless: whole policies, no segments
 
-#: Found by these tests, reported, not fixed here (issue 14 does not change evtele/): the
-#: what-if timeline of a decision adds the new parts with origin ``k``, but the operator
-#: records a whole policy under ``PolicyMsg.origin_step``, its ``k0``; the policy in force
-#: (origin = its own k0 > k) then outranks the candidate, which never takes effect in the
-#: what-if: J_new == J_old and d_ctrl = 0 at every decision after the first, on a timed
-#: link that sends whole policies (lossless, no segments).
-WHOLE_POLICY_TRIAL_BUG = pytest.mark.xfail(
-    strict=True,
-    reason="OperatorNode.decide/_compact: what-if parts of a whole policy added with origin "
-    "k, recorded with origin k0: d_ctrl = 0 after the first decision (reported)",
-)
+# On WHOLE, a later decision's what-if must record the candidate as the operator will: a
+# whole policy under its own k0 (PolicyMsg.origin_step). Under the decision step k, the
+# policy in force (origin = its k0 > k when the lead exceeds the replanning period)
+# outranked it, the candidate never took effect in the what-if, and d_ctrl was 0 at every
+# decision after the first (found by these tests, fixed in OperatorNode.decide/_compact).
 
 
 @pytest.mark.parametrize(
@@ -146,8 +140,8 @@ WHOLE_POLICY_TRIAL_BUG = pytest.mark.xfail(
         (SEGMENTS, "auto", None),
         # the full policy from k_valid on, inputs at their limits
         (SEGMENTS, "full", (1.0, 1.0)),
-        pytest.param(WHOLE, "full", (1.0, 1.0), marks=WHOLE_POLICY_TRIAL_BUG),
-        pytest.param(WHOLE, "knots16", None, marks=WHOLE_POLICY_TRIAL_BUG),
+        (WHOLE, "full", (1.0, 1.0)),
+        (WHOLE, "knots16", None),
     ],
     ids=[
         "segments-knots16",
@@ -215,7 +209,7 @@ _SATURATED = {"policy_encoding": "auto", "u_max": (1.0, 1.0)}
         # whole policies that take effect after the decision, inputs at their limits: the
         # first decision (an empty timeline), then later ones
         (WHOLE, _SATURATED, (0,)),
-        pytest.param(WHOLE, _SATURATED, (0, 5, 10), marks=WHOLE_POLICY_TRIAL_BUG),
+        (WHOLE, _SATURATED, (0, 5, 10)),
     ],
     ids=["segments", "whole-saturated-first", "whole-saturated"],
 )

@@ -291,7 +291,7 @@ class OperatorNode:
         else:
             trial = self.timeline.copy()
             for part in parts:
-                trial.add(k, part.k0, part.k0, part)
+                trial.add(k if self.segment_steps > 0 else part.k0, part.k0, part.k0, part)
             candidate = self._executed(trial, k, k_end, new)
         J_new = float(self.controller.cost_of(candidate, k, x))
         compact: list[PolicyMsg] | None = None
@@ -304,7 +304,7 @@ class OperatorNode:
             if compact is not None:
                 trial = self.timeline.copy()
                 for m in compact:
-                    trial.add(k, m.k0, m.k0, policy_from_wire(m, self.u_min, self.u_max))
+                    trial.add(m.origin_step, m.k0, m.k0, policy_from_wire(m, self.u_min, self.u_max))
                 candidate = self._executed(trial, k, k_end, new)
             J_new = self._expected_cost(candidate, k)
             J_old = None if old is None else self._expected_cost(old, k)
@@ -403,7 +403,7 @@ class OperatorNode:
                 return float(self.controller.cost_of(decoded_parts[0], k, x))
             trial = self.timeline.copy()
             for p in decoded_parts:
-                trial.add(k, p.k0, p.k0, p)
+                trial.add(k if self.segment_steps > 0 else p.k0, p.k0, p.k0, p)
             return float(self.controller.cost_of(self._executed(trial, k, k_end, new), k, x))
 
         done: list = []
