@@ -304,7 +304,9 @@ class OperatorNode:
             if compact is not None:
                 trial = self.timeline.copy()
                 for m in compact:
-                    trial.add(m.origin_step, m.k0, m.k0, policy_from_wire(m, self.u_min, self.u_max))
+                    trial.add(
+                        m.origin_step, m.k0, m.k0, policy_from_wire(m, self.u_min, self.u_max)
+                    )
                 candidate = self._executed(trial, k, k_end, new)
             J_new = self._expected_cost(candidate, k)
             J_old = None if old is None else self._expected_cost(old, k)
