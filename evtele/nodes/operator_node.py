@@ -291,7 +291,7 @@ class OperatorNode:
         else:
             trial = self.timeline.copy()
             for part in parts:
-                trial.add(k if self.segment_steps > 0 else part.k0, part.k0, part.k0, part)
+                trial.add(self._origin(k, part), part.k0, part.k0, part)
             candidate = self._executed(trial, k, k_end, new)
         J_new = float(self.controller.cost_of(candidate, k, x))
         compact: list[PolicyMsg] | None = None
@@ -405,7 +405,7 @@ class OperatorNode:
                 return float(self.controller.cost_of(decoded_parts[0], k, x))
             trial = self.timeline.copy()
             for p in decoded_parts:
-                trial.add(k if self.segment_steps > 0 else p.k0, p.k0, p.k0, p)
+                trial.add(self._origin(k, p), p.k0, p.k0, p)
             return float(self.controller.cost_of(self._executed(trial, k, k_end, new), k, x))
 
         done: list = []
@@ -484,6 +484,11 @@ class OperatorNode:
             return k_valid, [tail]  # type: ignore[list-item]
         S = self.segment_steps
         return k_valid, [_tail(tail, a, S) for a in range(k_valid, end, S)]
+
+    def _origin(self, k: int, part: Policy) -> int:
+        """The origin a part decided at ``k`` is recorded under (``PolicyMsg.origin_step``):
+        ``k`` for a segment, the part's own ``k0`` for a whole policy."""
+        return k if self.segment_steps > 0 else int(part.k0)
 
     def _executed(
         self, timeline: PolicyTimeline, k: int, k_end: int, like: Policy
