@@ -50,6 +50,7 @@ def test_wheel_ships_robots_license_and_types(wheel):
             rel = f.relative_to(ROOT).as_posix()
             assert f"evtele/{rel}" in names, f"{rel} is not in the wheel"
     assert "evtele/py.typed" in names
+    assert "evtele/native/pinloop.cpp" in names  # compiled on first use (evtele.native)
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     meta = (
         zipfile.ZipFile(wheel)

@@ -100,6 +100,7 @@ class TrajectoryDynamics:
         self._tab_const: np.ndarray | None = None
         self._tab_scalars = np.zeros(2)  # [dt, gap scale] read by kern.euler_knot
         self._scratch: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._native_loop: Any = None  # the C++ loop, False: none, None: not looked up yet
 
     # -------------------------------------------------------------- helpers
     def _views(
@@ -252,11 +253,7 @@ class TrajectoryDynamics:
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
         tab = self._table(xs, us, F, r, Fx, Fu, None, 0.0)
         if tab is not None:
-            knot = _entry_point(kern.euler_knot)
-            step = pin.aba if Fx is None or Fu is None else pin.computeABADerivatives
-            for t in range(T):
-                step(m, d, qv[t], vv[t], uv[t])
-                knot(t, tab)
+            self._knots(T, xs, us, tab, Fx is not None and Fu is not None, qv, vv, uv)
             return bool(np.all(np.isfinite(xs[T])))
         ddq = self._ddq
         if Fx is None or Fu is None:
@@ -312,11 +309,7 @@ class TrajectoryDynamics:
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
         tab = self._table(xs, us, F, r, Fx, Fu, gaps, c)
         if tab is not None:
-            knot = _entry_point(kern.euler_knot)
-            step = pin.aba if Fx is None or Fu is None else pin.computeABADerivatives
-            for t in range(T):
-                step(m, d, qv[t], vv[t], uv[t])
-                knot(t, tab)
+            self._knots(T, xs, us, tab, Fx is not None and Fu is not None, qv, vv, uv)
             return bool(np.all(np.isfinite(xs[T])))
         ddq = self._ddq
         if Fx is None or Fu is None:
@@ -331,6 +324,58 @@ class TrajectoryDynamics:
                 cad(m, d, qv[t], vv[t], uv[t])
                 post_jac(t, xs, us, F, r, lohi, dt, clip, ddq, dq, dv, minv, Fx, Fu, gaps, c)
         return bool(np.all(np.isfinite(xs[T])))
+
+    def _knots(
+        self,
+        T: int,
+        xs: np.ndarray,
+        us: np.ndarray,
+        tab: np.ndarray,
+        jac: bool,
+        qv: list[np.ndarray],
+        vv: list[np.ndarray],
+        uv: list[np.ndarray],
+    ) -> None:
+        """Knots ``0 .. T-1`` of a table rollout: Pinocchio at ``(q_t, v_t, u_t)``, then
+        :func:`~evtele.control._kernels.euler_knot` (it writes ``u_{t+1}``, ``x_{t+1}``).
+
+        In one call of the C++ loop of :mod:`evtele.native` when it is available
+        (the same numbers), else from Python.
+        """
+        loop = self._native()
+        if loop is not None:
+            loop(
+                self._model,
+                self._data,
+                T,
+                self.nq,
+                self._ddq.shape[0],
+                self.nx,
+                self.nu,
+                _address(xs),
+                _address(us),
+                _address(tab),
+                jac,
+            )
+            return
+        m, d = self._model, self._data
+        knot = _entry_point(kern.euler_knot)
+        step = pin.computeABADerivatives if jac else pin.aba
+        for t in range(T):
+            step(m, d, qv[t], vv[t], uv[t])
+            knot(t, tab)
+
+    def _native(self) -> Any:
+        """The C++ loop of :mod:`evtele.native` for this robot, or None (the Python loop)."""
+        if self._native_loop is None:
+            self._native_loop = False
+            if self.nu == self._ddq.shape[0]:  # the loop passes u as the joint torques
+                from evtele import native
+
+                loop = native.rollout_loop()
+                if loop is not None:
+                    self._native_loop = loop
+        return None if self._native_loop is False else self._native_loop
 
     def defects(self, xs: np.ndarray, us: np.ndarray, gaps: np.ndarray) -> bool:
         """``gaps[t+1] = f(xs[t], us[t]) - xs[t+1]``, ``gaps[0] = 0`` (a multiple-shooting guess).

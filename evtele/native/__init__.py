@@ -1,0 +1,179 @@
+"""A rollout's loop over knots in C++, built on first use and cached (optional).
+
+A nominal rollout of the Euler arm is one ``pinocchio.aba`` (or
+``computeABADerivatives``) call and one compiled knot kernel per knot, from a
+Python loop; the binding's conversion of its five arguments is about half of
+each knot (0.96 of 1.23 us per plain knot on the arm, 1.6 of 2.1 us per knot
+with Jacobians). :func:`rollout_loop` returns a function that runs the whole
+loop in C++ (``pinloop.cpp``): per knot the same Pinocchio algorithm on the same
+``Model``/``Data``, then the arithmetic of the knot kernel
+:func:`~evtele.control._kernels.euler_knot` in the same order, read from the
+same table of addresses, so every number is the same as the Python loop's
+(tests/test_native.py compares them bit for bit on every shipped robot; a
+change to that kernel must be made in ``pinloop.cpp`` too).
+
+The extension is compiled with the system's C++ compiler against the
+installed Pinocchio's headers and library (and Eigen's headers, the
+``cmeel-eigen`` package), once per Pinocchio version and source, into
+``evtele/native/__pycache__`` (or ``$XDG_CACHE_HOME/evtele`` if that is not
+writable); about 15 s the first time, like numba's first compilation. Without a
+compiler or headers, or with ``EVTELE_NATIVE=0`` in the environment, nothing is
+built and the rollouts keep their Python loop (:func:`status` says why).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["rollout_loop", "status"]
+
+_SOURCE = Path(__file__).with_name("pinloop.cpp")
+#: Pinocchio's interface definitions (its CMake targets') and ours.
+_DEFINES = (
+    "NDEBUG",
+    "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION",
+    "PINOCCHIO_WITH_COLLISION",
+    "BOOST_MPL_LIMIT_LIST_SIZE=30",
+    "BOOST_MPL_LIMIT_VECTOR_SIZE=30",
+    "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
+    "BOOST_FUSION_INVOKE_MAX_ARITY=12",
+)
+# no FMA contraction: the knot's arithmetic must round as numba's kernel does
+_FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-fvisibility=hidden", "-ffp-contract=off")
+
+_lock = threading.Lock()
+_state: dict[str, Any] = {}
+
+
+def status() -> str:
+    """Why the C++ loop is used or not (after the first :func:`rollout_loop`)."""
+    return str(_state.get("status", "not tried yet"))
+
+
+def rollout_loop() -> Callable[..., None] | None:
+    """``f(model, data, T, nq, nv, nx, nu, xs_addr, us_addr, tab_addr, jac)``, or
+    ``None`` when the extension cannot be built or loaded here."""
+    if "fn" in _state:
+        return _state["fn"]  # type: ignore[no-any-return]
+    with _lock:
+        if "fn" not in _state:
+            fn = None
+            if os.environ.get("EVTELE_NATIVE", "1") == "0":
+                _state["status"] = "off (EVTELE_NATIVE=0)"
+            else:
+                try:
+                    fn = _load().rollout
+                    _state["status"] = "on"
+                except Exception as err:  # noqa: BLE001 - any failure: the Python loop
+                    _state["status"] = f"off ({type(err).__name__}: {err})"
+            _state["fn"] = fn
+    return _state["fn"]  # type: ignore[no-any-return]
+
+
+def _prefix() -> Path:
+    import pinocchio
+
+    # every cmeel package installs into one prefix next to site-packages' pinocchio
+    here = Path(pinocchio.__file__).resolve()
+    for parent in here.parents:
+        cand = parent / "cmeel.prefix"
+        if (cand / "include" / "pinocchio").is_dir():
+            return cand
+    raise FileNotFoundError("Pinocchio's headers (cmeel.prefix/include/pinocchio) not found")
+
+
+def _build_inputs() -> tuple[list[str], str]:
+    import pinocchio
+
+    prefix = _prefix()
+    eigen = prefix / "include" / "eigen3"
+    if not (eigen / "Eigen" / "Core").is_file():
+        raise FileNotFoundError(f"Eigen's headers not found in {eigen} (pip install cmeel-eigen)")
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if cxx is None:
+        raise FileNotFoundError("no C++ compiler (c++ or g++, or $CXX)")
+    lib = prefix / "lib"
+    boost_python = f"boost_python{sys.version_info.major}{sys.version_info.minor}"
+    argv = [
+        cxx,
+        *_FLAGS,
+        *(f"-D{d}" for d in _DEFINES),
+        f"-I{prefix / 'include'}",
+        f"-I{eigen}",
+        f"-I{sysconfig.get_paths()['include']}",
+        str(_SOURCE),
+        f"-L{lib}",
+        f"-Wl,-rpath,{lib}",
+        "-lpinocchio_default",
+        f"-l{boost_python}",
+    ]
+    key = hashlib.sha256(
+        "\0".join(
+            [
+                _SOURCE.read_text(),
+                pinocchio.__version__,
+                str(prefix),
+                sysconfig.get_config_var("EXT_SUFFIX") or "",
+                *argv[:-6],
+            ]
+        ).encode()
+    ).hexdigest()[:16]
+    return argv, key
+
+
+def _cache_dirs() -> list[Path]:
+    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return [Path(__file__).with_name("__pycache__"), Path(xdg) / "evtele"]
+
+
+def _load() -> Any:
+    argv, key = _build_inputs()
+    name = f"_pinloop-{key}{sysconfig.get_config_var('EXT_SUFFIX') or '.so'}"
+    target = None
+    for d in _cache_dirs():
+        if (d / name).is_file():
+            target = d / name
+            break
+    if target is None:
+        target = _compile(argv, name)
+    loader = importlib.machinery.ExtensionFileLoader("_pinloop", str(target))
+    spec = importlib.util.spec_from_file_location("_pinloop", str(target), loader=loader)
+    if spec is None:
+        raise ImportError(f"cannot load {target}")
+    mod = importlib.util.module_from_spec(spec)
+    loader.exec_module(mod)
+    return mod
+
+
+def _compile(argv: list[str], name: str) -> Path:
+    errors = []
+    for d in _cache_dirs():
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".pinloop-", suffix=".so", dir=d)
+        except OSError as err:
+            errors.append(f"{d}: {err}")
+            continue
+        os.close(fd)
+        try:
+            out = subprocess.run([*argv, "-o", tmp], capture_output=True, text=True)
+            if out.returncode != 0:
+                raise RuntimeError(f"compiling {_SOURCE.name} failed: {out.stderr[-500:]}")
+            os.replace(tmp, d / name)  # atomic: a concurrent build replaces it with the same
+            return d / name
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    raise OSError("no writable cache folder: " + "; ".join(errors))

@@ -1,0 +1,78 @@
+"""The C++ loop over knots (evtele.native) gives the Python loop's numbers bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evtele import native
+from evtele.control.dynamics import TrajectoryDynamics
+from evtele.robot import load_robot
+
+
+def _loop_or_skip() -> None:
+    if native.rollout_loop() is None:
+        reason = native.status()
+        if "EVTELE_NATIVE=0" in reason or "FileNotFoundError" in reason:
+            pytest.skip(f"the C++ loop is not available here: {reason}")
+        pytest.fail(f"the C++ loop failed to build or load: {reason}")
+
+
+def _pair(robot) -> tuple[TrajectoryDynamics, TrajectoryDynamics]:
+    """Two workspaces of ``robot``: one on the C++ loop, one forced onto the Python loop."""
+    fast, slow = TrajectoryDynamics(robot), TrajectoryDynamics(robot)
+    slow._native_loop = False
+    assert fast._native() is not None and slow._native() is None
+    return fast, slow
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "ur5", "panda"])
+@pytest.mark.parametrize("mode", ["plain", "jacobians", "gaps"])
+def test_c_loop_equals_python_loop_bit_for_bit(name, mode) -> None:
+    _loop_or_skip()
+    robot = load_robot(name)
+    fast, slow = _pair(robot)
+    rng = np.random.default_rng(7)
+    T, nx, nu = 300, robot.nx, robot.nu
+    # a joint-space PD law with noise on every gain: finite on every robot, every knot different
+    nq = nx - nu
+    F = 0.1 * rng.standard_normal((T, nu, nx))
+    F[:, :, :nq] -= 5.0 * np.eye(nu)
+    F[:, :, nq:] -= 1.0 * np.eye(nu)
+    r = 0.5 * rng.standard_normal((T, nu))
+    x0 = 0.3 * rng.standard_normal(nx)
+    gaps = 1e-3 * rng.standard_normal((T + 1, nx))
+    out = {}
+    for label, td in (("c", fast), ("py", slow)):
+        xs, us = np.zeros((T + 1, nx)), np.zeros((T, nu))
+        Fx, Fu = np.zeros((T, nx, nx)), np.zeros((T, nx, nu))
+        jac = (Fx, Fu) if mode != "plain" else (None, None)
+        g = (gaps, 0.5) if mode == "gaps" else (None, 0.0)
+        ok = td.rollout(x0, F, r, xs, us, *jac, *g)
+        out[label] = (ok, xs, us, Fx, Fu)
+    assert out["c"][0] == out["py"][0]
+    assert np.isfinite(out["py"][1]).all()  # a trajectory worth comparing
+    for a, b in zip(out["c"][1:], out["py"][1:], strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+def test_c_loop_reports_divergence_like_the_python_loop() -> None:
+    _loop_or_skip()
+    fast, slow = _pair(load_robot("two_link_arm"))
+    T = 50
+    for td in (fast, slow):
+        xs, us = np.zeros((T + 1, 4)), np.zeros((T, 2))
+        assert not td.rollout(np.zeros(4), np.zeros((T, 2, 4)), np.full((T, 2), np.nan), xs, us)
+
+
+def test_without_the_c_loop_rollouts_keep_the_python_loop(monkeypatch) -> None:
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setenv("EVTELE_NATIVE", "0")
+    assert native.rollout_loop() is None
+    assert "EVTELE_NATIVE=0" in native.status()
+    td = TrajectoryDynamics(load_robot("two_link_arm"))
+    assert td._native() is None
+    T = 20
+    xs, us = np.zeros((T + 1, 4)), np.zeros((T, 2))
+    assert td.rollout(np.zeros(4), np.zeros((T, 2, 4)), np.full((T, 2), 0.1), xs, us)
+    assert np.isfinite(xs).all() and not np.array_equal(xs[-1], xs[0])
