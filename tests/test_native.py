@@ -76,3 +76,26 @@ def test_without_the_c_loop_rollouts_keep_the_python_loop(monkeypatch) -> None:
     xs, us = np.zeros((T + 1, 4)), np.zeros((T, 2))
     assert td.rollout(np.zeros(4), np.zeros((T, 2, 4)), np.full((T, 2), 0.1), xs, us)
     assert np.isfinite(xs).all() and not np.array_equal(xs[-1], xs[0])
+
+
+def test_a_refused_call_falls_back_to_the_python_loop() -> None:
+    """The C++ loop checks that the table's Pinocchio buffers are its Data's; if not, the
+    rollout runs in Python (same numbers) and the workspace stops asking it."""
+    _loop_or_skip()
+    robot = load_robot("two_link_arm")
+    fast, slow = _pair(robot)
+    other = robot.model.createData()
+    real = fast._native_loop
+
+    def wrong_data(model, data, *rest):
+        return real(model, other, *rest)  # a Data whose buffers the table does not hold
+
+    fast._native_loop = wrong_data
+    T = 30
+    out = []
+    for td in (fast, slow):
+        xs, us = np.zeros((T + 1, 4)), np.zeros((T, 2))
+        assert td.rollout(np.zeros(4), np.zeros((T, 2, 4)), np.full((T, 2), 0.1), xs, us)
+        out.append(xs.tobytes() + us.tobytes())
+    assert out[0] == out[1]
+    assert fast._native_loop is False

@@ -344,20 +344,25 @@ class TrajectoryDynamics:
         """
         loop = self._native()
         if loop is not None:
-            loop(
-                self._model,
-                self._data,
-                T,
-                self.nq,
-                self._ddq.shape[0],
-                self.nx,
-                self.nu,
-                _address(xs),
-                _address(us),
-                _address(tab),
-                jac,
-            )
-            return
+            try:
+                loop(
+                    self._model,
+                    self._data,
+                    T,
+                    self.nq,
+                    self._ddq.shape[0],
+                    self.nx,
+                    self.nu,
+                    _address(xs),
+                    _address(us),
+                    _address(tab),
+                    jac,
+                )
+                return
+            except (TypeError, ValueError):
+                # it checks its arguments before it computes anything (a Data whose
+                # buffers it does not see where the table has them, say): the Python loop
+                self._native_loop = False
         m, d = self._model, self._data
         knot = _entry_point(kern.euler_knot)
         step = pin.computeABADerivatives if jac else pin.aba
