@@ -39,7 +39,7 @@ class Gaussian:
                 f"Gaussian cov has shape {cov.shape}; it must be ({n}, {n}) to match the mean"
             )
         mean = mean.copy()  # no view of the caller's array is kept
-        mean.flags.writeable = False
+        mean.setflags(write=False)
         # a new array, (cov + cov') * 0.5: no copy of the caller's is kept
         if cov.flags.c_contiguous and n > 0:
             sym = np.empty((n, n))
@@ -47,7 +47,7 @@ class Gaussian:
         else:
             sym = cov + cov.T
             sym *= 0.5
-        sym.flags.writeable = False
+        sym.setflags(write=False)
         setattr_ = object.__setattr__
         setattr_(self, "mean", mean)
         setattr_(self, "cov", sym)
@@ -64,8 +64,8 @@ class Gaussian:
         matrix returns its numbers).
         """
         g = object.__new__(cls)
-        mean.flags.writeable = False
-        cov.flags.writeable = False
+        mean.setflags(write=False)
+        cov.setflags(write=False)
         setattr_ = object.__setattr__
         setattr_(g, "mean", mean)
         setattr_(g, "cov", cov)
