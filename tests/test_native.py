@@ -99,3 +99,47 @@ def test_a_refused_call_falls_back_to_the_python_loop() -> None:
         out.append(xs.tobytes() + us.tobytes())
     assert out[0] == out[1]
     assert fast._native_loop is False
+
+
+def _ekf_pair(robot):
+    """Two predictors of ``robot``: one on the C++ time update, one on the numba kernel."""
+    from evtele.estimation.ekf import ExtendedKalmanFilter
+
+    Q = 1e-4 * np.eye(robot.nx)
+    fast, slow = ExtendedKalmanFilter(robot, None, Q), ExtendedKalmanFilter(robot, None, Q)
+    slow._native = False
+    return fast, slow
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "ur5", "panda"])
+def test_c_ekf_time_update_equals_the_numba_kernel_bit_for_bit(name) -> None:
+    _loop_or_skip()
+    from evtele.estimation.belief import Gaussian
+
+    robot = load_robot(name)
+    fast, slow = _ekf_pair(robot)
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        M = rng.standard_normal((robot.nx, robot.nx))
+        b = Gaussian(0.5 * rng.standard_normal(robot.nx), 0.01 * M @ M.T, k)
+        u = rng.standard_normal(robot.nu)
+        a, c = fast.predict(b, u), slow.predict(b, u)
+        assert a.mean.tobytes() == c.mean.tobytes() and a.cov.tobytes() == c.cov.tobytes()
+        assert a.k == c.k == k + 1
+    assert fast._native not in (None, False)  # the C++ path was taken
+
+
+def test_a_refused_ekf_call_falls_back_to_the_numba_kernel() -> None:
+    """A wrong-sized array makes the C++ time update refuse before it computes; the
+    predictor then gives the kernel's numbers and stops asking it."""
+    _loop_or_skip()
+    from evtele.estimation.belief import Gaussian
+
+    fast, slow = _ekf_pair(load_robot("two_link_arm"))
+    fast.predict(Gaussian(np.zeros(4), np.eye(4), 0), np.zeros(2))
+    fast._T = np.empty((3, 3))  # the scratch of another size: refused
+    b = Gaussian(np.array([0.1, -0.2, 0.3, 0.05]), 0.02 * np.eye(4), 5)
+    u = np.array([0.4, -0.1])
+    a, c = fast.predict(b, u), slow.predict(b, u)
+    assert a.mean.tobytes() == c.mean.tobytes() and a.cov.tobytes() == c.cov.tobytes()
+    assert fast._native is False

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pinocchio as pin
 
@@ -47,6 +49,8 @@ class ExtendedKalmanFilter(Estimator):
         self._nq = int(robot.nq)
         self._Fx = np.empty((robot.nx, robot.nx))
         self._Fu = np.empty((robot.nx, robot.nu))
+        self._T = np.empty((robot.nx, robot.nx))  # scratch: Fx P
+        self._native: Any = None  # the C++ time update; False: none; None: not looked up
 
     def predict(self, belief: Gaussian, u: np.ndarray) -> Gaussian:
         """Time update ``p_{k|k} -> p_{k+1|k}``; for a Pinocchio robot with Euler steps,
@@ -57,6 +61,34 @@ class ExtendedKalmanFilter(Estimator):
             robot = self.robot
             nq, n = self._nq, self.nx
             data = robot.data
+            native = self._native
+            if native is None:
+                native = self._native = self._native_predict()
+            if native is not False:
+                Q = self.Q.cov(belief.k)
+                if Q.dtype == np.float64 and Q.flags.c_contiguous and u.flags.c_contiguous:
+                    x_next = np.empty(n)
+                    cov_new = np.empty((n, n))
+                    try:
+                        native(
+                            robot.model,
+                            data,
+                            robot.ts_s,
+                            mean,
+                            cov,
+                            u,
+                            Q,
+                            x_next,
+                            self._Fx,
+                            self._Fu,
+                            cov_new,
+                            self._T,
+                            self._dgemm,
+                        )
+                    except (ValueError, TypeError, BufferError):
+                        self._native = False  # e.g. a foreign Data: the numba kernel
+                    else:
+                        return Gaussian.trusted(x_next, cov_new, belief.k + 1)
             q, v = mean[:nq], mean[nq:]
             da_dq, da_dv, minv = pin.computeABADerivatives(robot.model, data, q, v, u)
             x_next = np.empty(n)
@@ -82,6 +114,17 @@ class ExtendedKalmanFilter(Estimator):
             # cov_new is exactly symmetric (propagate_cov): the belief takes it as it is
             return Gaussian.trusted(x_next, cov_new, belief.k + 1)
         return super().predict(belief, u)
+
+    def _native_predict(self) -> Any:
+        """The C++ time update of :mod:`evtele.native` (the same numbers as
+        :func:`~evtele._linalg.ekf_time_update`), or False."""
+        from evtele import native
+
+        fn = native.ekf_predict()
+        if fn is None or self.robot.nq != self.robot.nv:
+            return False
+        self._dgemm = native.dgemm_capsule()
+        return fn
 
     def _predict(
         self, mean: np.ndarray, cov: np.ndarray, u: np.ndarray, k: int

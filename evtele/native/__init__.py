@@ -37,7 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["rollout_loop", "status"]
+__all__ = ["rollout_loop", "ekf_predict", "dgemm_capsule", "status"]
 
 _SOURCE = Path(__file__).with_name("pinloop.cpp")
 #: Pinocchio's interface definitions (its CMake targets') and ours.
@@ -62,24 +62,56 @@ def status() -> str:
     return str(_state.get("status", "not tried yet"))
 
 
-def rollout_loop() -> Callable[..., None] | None:
-    """``f(model, data, T, nq, nv, nx, nu, xs_addr, us_addr, tab_addr, jac)``, or
-    ``None`` when the extension cannot be built or loaded here."""
-    if "fn" in _state:
-        return _state["fn"]  # type: ignore[no-any-return]
+def _module() -> Any:
+    """The loaded extension, or ``None`` when it cannot be built or loaded here."""
+    if "mod" in _state:
+        return _state["mod"]
     with _lock:
-        if "fn" not in _state:
-            fn = None
+        if "mod" not in _state:
+            mod = None
             if os.environ.get("EVTELE_NATIVE", "1") == "0":
                 _state["status"] = "off (EVTELE_NATIVE=0)"
             else:
                 try:
-                    fn = _load().rollout
+                    mod = _load()
                     _state["status"] = "on"
                 except Exception as err:  # noqa: BLE001 - any failure: the Python loop
                     _state["status"] = f"off ({type(err).__name__}: {err})"
-            _state["fn"] = fn
-    return _state["fn"]  # type: ignore[no-any-return]
+            _state["mod"] = mod
+    return _state["mod"]
+
+
+def rollout_loop() -> Callable[..., None] | None:
+    """``f(model, data, T, nq, nv, nx, nu, xs_addr, us_addr, tab_addr, jac)``, or
+    ``None`` when the extension cannot be built or loaded here."""
+    mod = _module()
+    return None if mod is None else mod.rollout  # type: ignore[no-any-return]
+
+
+def ekf_predict() -> Callable[..., None] | None:
+    """``f(model, data, dt, mean, P, u, Q, x_next, Fx, Fu, P_next, T, dgemm)``: the EKF's
+    Euler time update (:func:`evtele._linalg.ekf_time_update` after Pinocchio's ABA
+    derivatives) in one call, the same numbers; ``None`` without the extension.
+
+    ``dgemm`` is :func:`dgemm_capsule`: ``Fx @ P`` goes through the BLAS routine numba's
+    matmul calls, so the product rounds as in the compiled kernel."""
+    mod = _module()
+    if mod is None or dgemm_capsule() is None:
+        return None
+    return getattr(mod, "ekf_predict", None)
+
+
+def dgemm_capsule() -> Any:
+    """scipy's ``cython_blas`` dgemm (the one numba's ``@`` of two float64 matrices calls),
+    or ``None``."""
+    if "dgemm" not in _state:
+        try:
+            from scipy.linalg import cython_blas
+
+            _state["dgemm"] = cython_blas.__pyx_capi__["dgemm"]
+        except Exception:  # noqa: BLE001 - no capsule: the numba kernel
+            _state["dgemm"] = None
+    return _state["dgemm"]
 
 
 def _prefix() -> Path:
