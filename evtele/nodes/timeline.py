@@ -101,6 +101,9 @@ class PolicyTimeline:
         self._zero = np.zeros(self.nu)
         self._zero.setflags(write=False)
         self.last: Segment | None = None  # the segment added last
+        #: bumped by every change of the record (add, correct): a key for callers' memos
+        self.version = 0
+        self._at: tuple[int, Segment | None] | None = None  # (k, segment_at(k)) of this version
 
     def __len__(self) -> int:
         return sum(len(o.segs) for o in self._origins.values())
@@ -129,11 +132,17 @@ class PolicyTimeline:
 
     def segment_at(self, k: int) -> Segment | None:
         """The segment in force at step ``k`` (``None``: none yet, zero torque)."""
+        at = self._at
+        if at is not None and at[0] == k:  # a node asks for the same step a few times
+            return at[1]
+        seg = None
         for origin in self._order:
             o = self._origins[origin]
             if o.first_sw() <= k:
-                return o.at(k)
-        return None
+                seg = o.at(k)
+                break
+        self._at = (k, seg)
+        return seg
 
     def policy_at(self, k: int) -> Policy | None:
         seg = self.segment_at(k)
@@ -155,6 +164,8 @@ class PolicyTimeline:
         seg = Segment(int(origin), int(k0), int(k_sw), policy)
         o.add(seg)
         self.last = seg
+        self.version += 1
+        self._at = None
         return seg
 
     def correct(self, origin: int, k0: int, k_sw: int | None) -> int | None:
@@ -168,6 +179,8 @@ class PolicyTimeline:
         old = o.remove(k0)
         if old is None:
             return None
+        self.version += 1
+        self._at = None
         if k_sw is not None:
             o.add(Segment(old.origin, old.k0, int(k_sw), old.policy))
             if k_sw == old.k_sw:
