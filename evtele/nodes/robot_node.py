@@ -149,6 +149,8 @@ class RobotNode:
         self._receipts: dict[tuple[int, int], ReceiptMsg] = {}  # (origin, k0) -> its receipt
         self._desync_since: int | None = None
         self._resync_due = False
+        # (k, p_check, timeline version, pi~(k, x_check_k)) of the last input_for_predictor
+        self._u_check: tuple[int, Gaussian, int, np.ndarray] | None = None
 
     # ------------------------------------------------------------ state
     @property
@@ -239,8 +241,19 @@ class RobotNode:
         return self.timeline.input(k, self.p_pending.mean)
 
     def input_for_predictor(self, k: int) -> np.ndarray:
-        """``pi~(k, x_check_k)`` on the known copy: the input the operator's predictor uses."""
-        return self.timeline.input(k, self.p_check.mean)
+        """``pi~(k, x_check_k)`` on the known copy: the input the operator's predictor uses.
+
+        Asked twice a step (the simulator's check, then :meth:`propagate`): the second
+        time, with the same step, copy and record, it is the array of the first (do not
+        write into it).
+        """
+        pc, tl = self.p_check, self.timeline
+        memo = self._u_check
+        if memo is not None and memo[0] == k and memo[1] is pc and memo[2] == tl.version:
+            return memo[3]
+        u = tl.input(k, pc.mean)
+        self._u_check = (k, pc, tl.version, u)
+        return u
 
     def propagate(self, u_applied: np.ndarray) -> None:
         """Step 6: the estimator with ``u_k``; each copy with ``pi~(k, its own mean)``."""
