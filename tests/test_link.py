@@ -161,6 +161,24 @@ def test_ideal_link_reproduces_the_v1_episodes_bit_for_bit() -> None:
 
 
 # ------------------------------------------------------------- timed, lossless
+def test_the_ideal_links_lead_is_zero_for_every_size_so_the_operator_asks_none() -> None:
+    """make_nodes gives the operator no lead function on the ideal link (it would size every
+    new policy for a lead that is 0 whatever the size); on a timed link it does."""
+    task = _paper(duration_s=0.2)
+    ideal = build_setup(task, 0)
+    assert ideal.robot is not None and ideal.operator.lead_steps is None
+    from evtele.transport.link import make_link
+
+    link = make_link(LinkSettings(), ideal.transport, ideal.ts_s)
+    assert link.zero_lead
+    for k in (0, 1, 7, 999, 10**6):
+        for nbytes in (8, 100, 5000, 10**6):
+            assert link.lead_steps("operator", nbytes, k, 1, 2) == 0
+    timed = build_setup(task, 0, link=LinkSettings(kind="timed"))
+    assert timed.operator.lead_steps is not None
+    assert timed.operator.lead_steps(0, 5000) > 0
+
+
 def test_timed_can_paper_scenario_first_policy_takes_bus_time_robot_waits_on_its_watchdog():
     res = run_episode(_paper(), 0, link=LinkSettings("timed"))
     a, s = res.arrays, res.summary

@@ -65,8 +65,8 @@ def _planner_main(conn, task: Task, seed: int, bus: BusOptions, link, budget_ste
 
     normal_priority()  # the loop may run at a real-time priority; replanning must not
     planner = node_setup(task, seed, bus, link).operator
-    link_lead = planner.lead_steps
-    assert link_lead is not None
+    # None: a link whose lead is always 0 (make_nodes passes none then)
+    link_lead = planner.lead_steps or (lambda k, nbytes: 0)
 
     def lead_steps(k: int, nbytes: int) -> int:
         # after step 0 (decided before the clock starts) the worker's time comes first

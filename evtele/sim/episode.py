@@ -647,7 +647,10 @@ def make_nodes(
         u_max=u_max,
         wire_image=wire_image,
         encoded_size=link.transport.wire_size,
-        lead_steps=lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
+        # a link whose lead is always 0 needs no lead (nor the sizes it would take)
+        lead_steps=None
+        if link.zero_lead
+        else lambda k, nbytes: link.lead_steps("operator", nbytes, k, 1, 2),
         receipt_timeout=receipt_timeout,
         segment_steps=segment_steps,
         k_end=getattr(controller, "k_end", None),

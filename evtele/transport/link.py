@@ -140,6 +140,9 @@ class Link(ABC):
     """Between the nodes and a transport; driven by the simulator's clock (seconds)."""
 
     name: str
+    #: every message arrives before the next phase of its step, whatever its size:
+    #: :meth:`lead_steps` is 0 for every message
+    zero_lead: bool = False
 
     def __init__(self, transport: Any, ts_s: float) -> None:
         self.transport = transport
@@ -228,6 +231,7 @@ class IdealLink(Link):
     """Lockstep: a message sent in one phase is delivered before the next."""
 
     name = "ideal"
+    zero_lead = True
 
     def __init__(self, transport: Any, ts_s: float) -> None:
         super().__init__(transport, ts_s)
