@@ -138,6 +138,9 @@ class JointLimitPenalty(Cost):
     def total(self, k0: int, xs: np.ndarray, us: np.ndarray) -> float:
         J = self.base.total(k0, xs, us)
         T = us.shape[0]
+        q = xs[: T + 1, : self.nq]
+        if (q >= self.q_lo).all() and (q <= self.q_hi).all():
+            return J  # no state past the shrunk limits: every excess is 0 (a NaN: below)
         p = float(np.sum(self.penalty(xs[:T, : self.nq])))
         p += float(self.penalty(xs[T, : self.nq], self.terminal_weight))
         # exactly the base cost when no state is past the shrunk limits
