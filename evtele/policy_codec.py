@@ -298,25 +298,23 @@ def _pack_knots(values: np.ndarray, knots: np.ndarray, bits: int) -> bytes:
         out.append(v32.tobytes())
         return b"".join(out)
     levels = (1 << bits) - 1
-    nb = -(-N // BLOCK)
-    offsets = np.empty((S, nb), dtype="<f4")
-    steps = np.empty((S, nb), dtype="<f4")
-    q = np.empty((S, N), dtype=np.int64)
+    # every block of BLOCK knots at once: the same operations, element for element, as one
+    # block at a time (min/max are exact; each value meets its own block's offset and step)
+    starts = np.arange(0, N, BLOCK)
     with np.errstate(over="ignore", invalid="ignore"):
-        for b in range(nb):
-            blk = values[b * BLOCK : (b + 1) * BLOCK].T  # [S, n]
-            lo, hi = blk.min(axis=1), blk.max(axis=1)
-            o = lo.astype(np.float32)
-            o = np.where(o.astype(float) > lo, np.nextafter(o, np.float32(-np.inf)), o)
-            s = ((hi - o.astype(float)) / levels).astype(np.float32)
-            s = np.where(s.astype(float) * levels + o < hi, np.nextafter(s, np.float32(np.inf)), s)
-            offsets[:, b], steps[:, b] = o, s
-            sd = s.astype(float)
-            safe = np.where(sd > 0, sd, 1.0)
-            qb = np.where(
-                sd[:, None] > 0, np.rint((blk - o.astype(float)[:, None]) / safe[:, None]), 0
-            )
-            q[:, b * BLOCK : (b + 1) * BLOCK] = np.clip(qb, 0, levels)
+        lo = np.minimum.reduceat(values, starts, axis=0).T  # [S, nb]
+        hi = np.maximum.reduceat(values, starts, axis=0).T
+        o = lo.astype(np.float32)
+        o = np.where(o.astype(float) > lo, np.nextafter(o, np.float32(-np.inf)), o)
+        s = ((hi - o.astype(float)) / levels).astype(np.float32)
+        s = np.where(s.astype(float) * levels + o < hi, np.nextafter(s, np.float32(np.inf)), s)
+        offsets = np.ascontiguousarray(o, dtype="<f4")
+        steps = np.ascontiguousarray(s, dtype="<f4")
+        of = np.repeat(o.astype(float), BLOCK, axis=1)[:, :N]  # [S, N]: each knot's block
+        sd = np.repeat(s.astype(float), BLOCK, axis=1)[:, :N]
+        safe = np.where(sd > 0, sd, 1.0)
+        qf = np.where(sd > 0, np.rint((values.T - of) / safe), 0)
+        q = np.clip(qf, 0, levels).astype(np.int64)
     if not (np.isfinite(offsets).all() and np.isfinite(steps).all()):
         raise _wire_error("a policy value is not finite in float32", "non_finite")
     scales = np.stack([offsets, steps], axis=2)  # per series, per block: offset, step
