@@ -18,11 +18,13 @@ the caller runs the numpy reference for that policy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from evtele._jit import njit
 
-__all__ = ["choose_knots_kernel", "FITS", "FAILS", "UNSURE"]
+__all__ = ["choose_knots_kernel", "from_knots_kernel", "FITS", "FAILS", "UNSURE"]
 
 FAILS, FITS, UNSURE = 0, 1, 2
 _MARGIN = 1e-12
@@ -141,3 +143,41 @@ def choose_knots_fast(
         knots,
     )
     return None if n < 0 else knots[:n].copy()
+
+
+@njit(cache=True)
+def from_knots_kernel(values, knots, nu, nx, F, r):  # pragma: no cover - compiled
+    """:func:`evtele.policy_codec._from_knots_reference` into ``F [M, nu, nx]``, ``r [M, nu]``
+    from ``values [S, N]`` at strictly increasing ``knots [N]`` (0 first, M-1 last); False
+    if a number is not finite.
+
+    Step by step, the reference's operations on each element in its order:
+    ``w = (t - a) / (b - a)`` of integers, ``v = v_a`` at a knot and ``v_a + w (v_b - v_a)``
+    between, then ``r_t[i] = u_bar_t[i] - F_t[i][0] x_bar_t[0] - ...`` one product at a time.
+    """
+    S, N = values.shape
+    M = F.shape[0]
+    nF = nu * nx
+    row = np.empty(S)
+    seg = 0
+    finite = True
+    for t in range(M):
+        while seg + 1 < N and knots[seg + 1] <= t:
+            seg += 1
+        a = knots[seg]
+        nxt = seg + 1 if seg + 1 < N else N - 1
+        b = knots[nxt]
+        w = (t - a) / (b - a) if b > a else 0.0
+        for c in range(S):
+            va = values[c, seg]
+            row[c] = va if t == a else va + w * (values[c, nxt] - va)
+        for i in range(nu):
+            acc = row[nF + i]
+            for j in range(nx):
+                g = row[i * nx + j]
+                F[t, i, j] = g
+                acc = acc - g * row[nF + nu + j]
+                finite = finite and math.isfinite(g)
+            r[t, i] = acc
+            finite = finite and math.isfinite(acc)
+    return finite

@@ -398,7 +398,24 @@ def _inflate(body: bytes, max_raw: int) -> bytes:
 def _from_knots(
     values: np.ndarray, knots: np.ndarray, M: int, nu: int, nx: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Interpolate ``values [S, N]`` to every step and form ``F`` and ``r`` (PROTOCOL.md)."""
+    """Interpolate ``values [S, N]`` to every step and form ``F`` and ``r`` (PROTOCOL.md);
+    compiled (:func:`~evtele._codec_kernels.from_knots_kernel`, the same numbers as
+    :func:`_from_knots_reference`)."""
+    from evtele._codec_kernels import from_knots_kernel
+
+    F = np.empty((M, nu, nx))
+    r = np.empty((M, nu))
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    k = np.ascontiguousarray(knots, dtype=np.int64)
+    if not from_knots_kernel(v, k, nu, nx, F, r):
+        raise _wire_error("the decoded policy is not finite", "non_finite")
+    return F, r
+
+
+def _from_knots_reference(
+    values: np.ndarray, knots: np.ndarray, M: int, nu: int, nx: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_from_knots` in numpy (the definition the compiled kernel must match)."""
     t = np.arange(M)
     seg = np.searchsorted(knots, t, side="right") - 1  # a = knots[seg] <= t
     seg = np.minimum(seg, len(knots) - 1)

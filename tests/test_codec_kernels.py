@@ -54,6 +54,30 @@ def test_compiled_knots_are_the_references() -> None:
             assert np.array_equal(fast, ref), (series.shape, tol)
 
 
+def _decoded(fn, values, knots, M, nu, nx) -> bytes | str:
+    try:
+        F, r = fn(values, knots, M, nu, nx)
+    except Exception as err:  # noqa: BLE001 - the error is part of what must agree
+        return repr(err)
+    return F.tobytes() + r.tobytes()
+
+
+def test_compiled_interpolation_is_the_references_bit_for_bit() -> None:
+    """_from_knots (compiled) gives _from_knots_reference's F and r, or its error."""
+    rng = np.random.default_rng(16)
+    for trial in range(300):
+        nu, nx, M = int(rng.integers(1, 4)), int(rng.integers(1, 9)), int(rng.integers(1, 300))
+        inner = rng.choice(np.arange(1, M - 1), size=min(max(M - 2, 0), 20), replace=False)
+        knots = np.unique(np.concatenate([[0], inner, [M - 1]])).astype(np.int64)
+        values = rng.standard_normal((nu * nx + nu + nx, knots.shape[0]))
+        values *= 10.0 ** rng.integers(-6, 6)
+        if trial % 10 == 0:
+            values[rng.integers(values.shape[0]), -1] = 1e308  # overflows in r: the error
+        fast = _decoded(pc._from_knots, values, knots, M, nu, nx)
+        ref = _decoded(pc._from_knots_reference, values, knots, M, nu, nx)
+        assert fast == ref, (trial, M, nu, nx)
+
+
 def test_a_comparison_on_the_tolerance_goes_to_the_reference() -> None:
     # the middle point misses the line by exactly tol * its largest magnitude
     series = np.array([[0.0, 1.0], [1.0, 1.0], [0.0, 1.0]])
