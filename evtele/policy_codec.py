@@ -182,7 +182,7 @@ class KnotsEncoding(PolicyEncoding):
         return _IDS[self.base_name]
 
     def encode_body(self, F, r, x_ref, float_format):  # noqa: ARG002 - format fixed by the id
-        series = nominal_series(F, r, x_ref)
+        series = _SERIES.get(F, r, x_ref)
         knots = _KNOTS.get(series, self.tol, F.shape[1], F.shape[2])
         raw = _pack_knots(series[knots], knots, self.bits)
         return zlib.compress(raw, 9) if self.compress else raw
@@ -194,6 +194,38 @@ def nominal_series(F: np.ndarray, r: np.ndarray, x_ref: np.ndarray | None) -> np
     xb = np.zeros((M, nx)) if x_ref is None else np.asarray(x_ref, dtype=float)[:M]
     ub = np.einsum("tij,tj->ti", F, xb) + r
     return np.concatenate([F.reshape(M, nu * nx), ub, xb], axis=1)
+
+
+class _SeriesMemo:
+    """The nominal series of the last policy: ``auto`` encodes the same arrays (a message's
+    read-only ``F``, ``r``, ``x_ref``) with every preset of its ladder."""
+
+    def __init__(self) -> None:
+        self._last: tuple[object, object, object, np.ndarray] | None = None
+
+    def get(self, F: np.ndarray, r: np.ndarray, x_ref: np.ndarray | None) -> np.ndarray:
+        last = self._last
+        if last is not None and last[0] is F and last[1] is r and last[2] is x_ref:
+            return last[3]
+        series = nominal_series(F, r, x_ref)
+        # the same objects stand for the same numbers only if nobody can write them
+        frozen = all(_frozen(a) for a in (F, r) + (() if x_ref is None else (x_ref,)))
+        if frozen:
+            series.setflags(write=False)
+        self._last = (F, r, x_ref, series) if frozen else None
+        return series
+
+
+def _frozen(a: object) -> bool:
+    """``a`` is an array that neither it nor any array it views can be written through."""
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return a is None
+
+
+_SERIES = _SeriesMemo()
 
 
 def choose_knots(series: np.ndarray, tol: float, nu: int, nx: int) -> np.ndarray:

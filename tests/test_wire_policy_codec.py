@@ -356,3 +356,22 @@ def test_knot_fit_limits_are_inclusive() -> None:
         floor = 1e-9 * np.abs(series[:, :2]).max(axis=0) + 1e-300
         u_floor = 1e-6 * np.abs(series[:, 1]).max() + 1e-12
         assert _choose_knots_reference(series, 1.0, 1, 1, floor, u_floor).tolist() == [0, 2]
+
+
+def test_the_series_memo_serves_only_arrays_nobody_can_write() -> None:
+    """auto encodes one message's read-only arrays with every preset: their series is kept;
+    a writable F that changes in place between two encodings gets its new series."""
+    from evtele import policy_codec as pc
+    from evtele.wire import PolicyMsg
+
+    rng = np.random.default_rng(5)
+    F, r, x = rng.normal(size=(50, 2, 4)), rng.normal(size=(50, 2)), rng.normal(size=(50, 4))
+    msg = PolicyMsg(0, F, r, x_ref=x)
+    memo = pc._SeriesMemo()
+    first = memo.get(msg.F, msg.r, msg.x_ref)
+    assert memo.get(msg.F, msg.r, msg.x_ref) is first
+    assert np.array_equal(first, pc.nominal_series(F, r, x))
+    a = memo.get(F, r, x)  # writable: computed, not kept
+    F[3] += 1.0
+    b = memo.get(F, r, x)
+    assert np.array_equal(b, pc.nominal_series(F, r, x)) and not np.array_equal(a, b)
