@@ -101,7 +101,11 @@ class JointLimitPenalty(Cost):
 
     # ------------------------------------------------------------ per step
     def stage(self, k: int, x: np.ndarray, u: np.ndarray) -> float:
-        return self.base.stage(k, x, u) + float(self.penalty(np.asarray(x)[: self.nq]))
+        q = np.asarray(x)[: self.nq]
+        if (q >= self.q_lo).all() and (q <= self.q_hi).all():
+            # inside the shrunk limits the penalty is exactly +0.0 (a NaN: below)
+            return self.base.stage(k, x, u) + 0.0
+        return self.base.stage(k, x, u) + float(self.penalty(q))
 
     def terminal(self, k: int, x: np.ndarray) -> float:
         p = self.penalty(np.asarray(x)[: self.nq], self.terminal_weight)
