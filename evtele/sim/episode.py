@@ -172,6 +172,8 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
     y0 = None
     realized = 0.0
     divergence = rn.trigger.divergence
+    # its decide() is divergence(p_hat, p_check): d_est may reuse the value it compared
+    plain_trigger = type(rn.trigger) is EstimationTrigger
     c = 0
     A["x_true"][0] = plant.x
     for k in range(K):
@@ -185,6 +187,8 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         # 2. robot: EKF update and estimation trigger (12)
         flight_before = rn.estimate_in_flight
         sensed = rn.sense(k, y, link.collect("robot", t_k + PHASES[0] * ts))
+        # what the trigger compared (sense() changes neither once it has decided not to send)
+        p_hat_trig, p_check_trig = rn.p_hat, rn.p_check
         link.submit("robot", sensed.outbox, t_k + PHASES[0] * ts)
         # 3.-4. operator: estimates (11), receipts, and at a decision step (16)-(17)
         decide = c < C and ctrl_steps[c] == k
@@ -220,13 +224,24 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         A["gamma_est"][k] = sensed.gamma
         A["retransmit_est"][k] = sensed.retransmission
         A["d_est_trigger"][k] = sensed.d_trigger
-        A["d_est"][k] = divergence(rn.p_hat, p_check_op)
         A["bytes_est_msg"][k] = _est_bytes(link, sensed.outbox)
         A["in_flight_est"][k] = flight_before or rn.estimate_in_flight
         A["in_flight_ctrl"][k] = op.policy_in_flight(k)
         u_pred = rn.input_for_predictor(k)
-        differ = not p_check_op.same_as(rn.p_check) or not np.array_equal(ost.u_pred, u_pred)
+        same_pred = p_check_op.same_as(rn.p_check)
+        differ = not same_pred or not np.array_equal(ost.u_pred, u_pred)
         A["predictors_differ"][k] = differ
+        if (
+            not sensed.gamma
+            and same_pred
+            and rn.p_hat is p_hat_trig
+            and rn.p_check is p_check_trig
+            and plain_trigger
+        ):
+            # the trigger's own divergence of these very numbers (same function, same bits)
+            A["d_est"][k] = sensed.d_trigger
+        else:
+            A["d_est"][k] = divergence(rn.p_hat, p_check_op)
         A["u"][k] = u
         if on_step is not None:
             on_step(k, plant.x, rn.p_hat, p_check_op, bool(sensed.gamma), bool(ctrl_sent))
