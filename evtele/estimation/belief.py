@@ -66,10 +66,12 @@ class Gaussian:
         g = object.__new__(cls)
         mean.setflags(write=False)
         cov.setflags(write=False)
-        setattr_ = object.__setattr__
-        setattr_(g, "mean", mean)
-        setattr_(g, "cov", cov)
-        setattr_(g, "k", int(k))
+        # the instance dict directly: what object.__setattr__ (the frozen dataclass's way
+        # around its own __setattr__) stores, at 0.8 instead of 1.15 us a belief
+        d = g.__dict__
+        d["mean"] = mean
+        d["cov"] = cov
+        d["k"] = k if type(k) is int else int(k)
         return g
 
     @property
