@@ -115,6 +115,12 @@ def main() -> None:
 
     saved = (pin.aba, pin.computeABADerivatives)
     pin.aba, pin.computeABADerivatives = wrap(pin.aba, "aba"), wrap(saved[1], "cad")
+    # the EKF's C++ time update calls Pinocchio from C++: count through its Python path
+    # (the same numbers)
+    from evtele.estimation.ekf import ExtendedKalmanFilter
+
+    orig_native = ExtendedKalmanFilter._native_predict
+    ExtendedKalmanFilter._native_predict = lambda self: False  # type: ignore[method-assign]
     dyn.TrajectoryDynamics.rollout = rollout  # type: ignore[method-assign]
     dyn.TrajectoryDynamics.linearize = linearize  # type: ignore[method-assign]
     ctl.Controller.cost_of = cost_of  # type: ignore[method-assign]
@@ -122,6 +128,7 @@ def main() -> None:
         res = run_episode(task, seed=args.seed)
     finally:
         pin.aba, pin.computeABADerivatives = saved
+        ExtendedKalmanFilter._native_predict = orig_native  # type: ignore[method-assign]
         dyn.TrajectoryDynamics.rollout = orig_rollout  # type: ignore[method-assign]
         dyn.TrajectoryDynamics.linearize = orig_linearize  # type: ignore[method-assign]
         ctl.Controller.cost_of = orig_cost_of  # type: ignore[method-assign]
