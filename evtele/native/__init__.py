@@ -1,4 +1,5 @@
-"""A rollout's loop over knots in C++, built on first use and cached (optional).
+"""A rollout's loop over knots, and the EKF's time update, in C++, built on first use and
+cached (optional).
 
 A nominal rollout of the Euler arm is one ``pinocchio.aba`` (or
 ``computeABADerivatives``) call and one compiled knot kernel per knot, from a
@@ -11,6 +12,14 @@ loop in C++ (``pinloop.cpp``): per knot the same Pinocchio algorithm on the same
 same table of addresses, so every number is the same as the Python loop's
 (tests/test_native.py compares them bit for bit on every shipped robot; a
 change to that kernel must be made in ``pinloop.cpp`` too).
+
+:func:`ekf_predict` is :class:`~evtele.estimation.ekf.ExtendedKalmanFilter`'s time
+update of an Euler robot in one call (three per step: the robot's EKF, its copy of
+the predictor, the operator's predictor): ``computeABADerivatives``, then
+:func:`~evtele._linalg.ekf_time_update`'s arithmetic in its order, with ``Fx P``
+through the BLAS ``dgemm`` that numba's matrix product calls (scipy's
+``cython_blas``, with numba's arguments), so the beliefs are the kernel's bit for
+bit (tests/test_native.py, every shipped robot).
 
 The extension is compiled with the system's C++ compiler against the
 installed Pinocchio's headers and library (and Eigen's headers, the
