@@ -249,12 +249,12 @@ class TrajectoryDynamics:
         if not self.fast:
             return self._rollout_generic(F, r, xs, us, Fx, Fu)
         kern.affine_input(0, xs, us, F, r, self.lohi, clip)
-        qv, vv, uv = self._views(xs, us)
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
         tab = self._table(xs, us, F, r, Fx, Fu, None, 0.0)
         if tab is not None:
-            self._knots(T, xs, us, tab, Fx is not None and Fu is not None, qv, vv, uv)
+            self._knots(T, xs, us, tab, Fx is not None and Fu is not None)
             return bool(np.all(np.isfinite(xs[T])))
+        qv, vv, uv = self._views(xs, us)
         ddq = self._ddq
         if Fx is None or Fu is None:
             aba = pin.aba
@@ -305,12 +305,12 @@ class TrajectoryDynamics:
                         return False
             return True
         kern.affine_input(0, xs, us, F, r, self.lohi, clip)
-        qv, vv, uv = self._views(xs, us)
         m, d, dt, lohi = self._model, self._data, self.dt, self.lohi
         tab = self._table(xs, us, F, r, Fx, Fu, gaps, c)
         if tab is not None:
-            self._knots(T, xs, us, tab, Fx is not None and Fu is not None, qv, vv, uv)
+            self._knots(T, xs, us, tab, Fx is not None and Fu is not None)
             return bool(np.all(np.isfinite(xs[T])))
+        qv, vv, uv = self._views(xs, us)
         ddq = self._ddq
         if Fx is None or Fu is None:
             aba, post = pin.aba, kern.euler_post_gap
@@ -332,15 +332,12 @@ class TrajectoryDynamics:
         us: np.ndarray,
         tab: np.ndarray,
         jac: bool,
-        qv: list[np.ndarray],
-        vv: list[np.ndarray],
-        uv: list[np.ndarray],
     ) -> None:
         """Knots ``0 .. T-1`` of a table rollout: Pinocchio at ``(q_t, v_t, u_t)``, then
         :func:`~evtele.control._kernels.euler_knot` (it writes ``u_{t+1}``, ``x_{t+1}``).
 
         In one call of the C++ loop of :mod:`evtele.native` when it is available
-        (the same numbers), else from Python.
+        (the same numbers), else from Python (only that needs the per-knot views).
         """
         loop = self._native()
         if loop is not None:
@@ -364,6 +361,7 @@ class TrajectoryDynamics:
                 # buffers it does not see where the table has them, say): the Python loop
                 self._native_loop = False
         m, d = self._model, self._data
+        qv, vv, uv = self._views(xs, us)
         knot = _entry_point(kern.euler_knot)
         step = pin.computeABADerivatives if jac else pin.aba
         for t in range(T):
