@@ -68,3 +68,32 @@ def test_example_script_runs():
     )
     assert r.returncode == 0, r.stderr
     assert "KF + LQR" in r.stdout and "Fact 1: True, Fact 2: True" in r.stdout
+
+
+def test_the_robots_predictor_input_follows_every_change_of_its_record() -> None:
+    """input_for_predictor answers a repeated question from its memo, and only then: a new
+    segment, a corrected one, a new copy or another timeline give the new input."""
+    from evtele.control.policies import AffinePolicy
+    from evtele.nodes.timeline import PolicyTimeline
+    from evtele.robot import SHIPPED_ROBOTS_DIR
+    from evtele.sim.episode import build_setup
+    from evtele.sim.task import load_task
+
+    task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+    rn = build_setup(task.with_overrides(duration_s=0.2), 0).robot
+    k = rn.p_check.k
+    zero = rn.input_for_predictor(k)
+    assert rn.input_for_predictor(k) is zero and not zero.any()  # no policy yet: the memo
+    pol = AffinePolicy(0, np.zeros((5, 2, 4)), np.full((5, 2), 0.25))
+    rn.timeline.add(0, 0, 0, pol)
+    assert np.array_equal(rn.input_for_predictor(k), [0.25, 0.25])
+    rn.timeline.correct(0, 0, None)  # removed again: zero torque
+    assert not rn.input_for_predictor(k).any()
+    other = PolicyTimeline(2)
+    other.add(0, 0, 0, AffinePolicy(0, np.zeros((5, 2, 4)), np.full((5, 2), -0.5)))
+    other.correct(0, 0, 0)  # the same switch step: a change of the record all the same
+    assert other.version == rn.timeline.version
+    rn.timeline = other  # another record at the same version as the first
+    assert np.array_equal(rn.input_for_predictor(k), [-0.5, -0.5])
+    rn.p_check = rn.p_check.with_step(k)  # a new copy (same numbers): asked again
+    assert np.array_equal(rn.input_for_predictor(k), [-0.5, -0.5])

@@ -149,8 +149,8 @@ class RobotNode:
         self._receipts: dict[tuple[int, int], ReceiptMsg] = {}  # (origin, k0) -> its receipt
         self._desync_since: int | None = None
         self._resync_due = False
-        # (k, p_check, timeline version, pi~(k, x_check_k)) of the last input_for_predictor
-        self._u_check: tuple[int, Gaussian, int, np.ndarray] | None = None
+        # (k, p_check, timeline, its version, pi~(k, x_check_k)) of the last input_for_predictor
+        self._u_check: tuple[int, Gaussian, PolicyTimeline, int, np.ndarray] | None = None
 
     # ------------------------------------------------------------ state
     @property
@@ -249,10 +249,16 @@ class RobotNode:
         """
         pc, tl = self.p_check, self.timeline
         memo = self._u_check
-        if memo is not None and memo[0] == k and memo[1] is pc and memo[2] == tl.version:
-            return memo[3]
+        if (
+            memo is not None
+            and memo[0] == k
+            and memo[1] is pc
+            and memo[2] is tl
+            and memo[3] == tl.version
+        ):
+            return memo[4]
         u = tl.input(k, pc.mean)
-        self._u_check = (k, pc, tl.version, u)
+        self._u_check = (k, pc, tl, tl.version, u)
         return u
 
     def propagate(self, u_applied: np.ndarray) -> None:
