@@ -21,15 +21,20 @@ found before any work starts: nothing is written.
 from __future__ import annotations
 
 import argparse
+import atexit
+import gc
 import math
+import os
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
 from evtele import __version__
 from evtele.errors import ConfigError, EvteleError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "entry", "build_parser"]
 
 PAPER_TASK = "two_link_arm/reach.toml"
 DESCRIPTION = (
@@ -828,24 +833,116 @@ def cmd_keygen(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command in ``argv`` (default ``sys.argv[1:]``); its exit code.
+
+    Returns, never exits the process (tests call it); :func:`entry` is the
+    command line's entry point.
+    """
+    return _dispatch(argv)[0]
+
+
+def _dispatch(
+    argv: list[str] | None, on_parsed: Callable[[argparse.Namespace], None] | None = None
+) -> tuple[int, str | None]:
+    """Exit code and command name of ``argv``; ``on_parsed(args)`` runs before the command."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) or a usage error (2), already printed
-        return int(exc.code or 0) if isinstance(exc.code, int | None) else 2
+        return (int(exc.code or 0) if isinstance(exc.code, int | None) else 2), None
     if args.cmd is None:
         parser.print_help(sys.stderr)
         print("evtele: error: give a command, e.g. 'evtele demo' or 'evtele run'", file=sys.stderr)
-        return 2
+        return 2, None
+    if on_parsed is not None:
+        on_parsed(args)
     try:
-        return int(args.func(args))
+        return int(args.func(args)), args.cmd
     except EvteleError as err:
         print(f"evtele: error: {err}", file=sys.stderr)
-        return 2
+        return 2, args.cmd
     except KeyboardInterrupt:
         print("evtele: interrupted", file=sys.stderr)
-        return 130
+        return 130, args.cmd
+
+
+# ------------------------------------------------------------- entry point
+#: Commands after which :func:`entry` ends the process without the interpreter's
+#: teardown. ``run`` is the short command whose start-up issue 15 counts; every
+#: file it writes is closed (atomic writes, the transport and the viewer closed in
+#: ``finally``) before :func:`main` returns. The long commands (sweeps, live
+#: operation) gain nothing measurable and keep the full teardown.
+FAST_EXIT_COMMANDS = frozenset({"run"})
+#: ``EVTELE_FAST_EXIT=0`` in the environment keeps the full teardown after every command.
+FAST_EXIT_ENV = "EVTELE_FAST_EXIT"
+
+
+def _start_up_done(args: argparse.Namespace) -> None:
+    """The start-up is over: freeze what it allocated, and collect garbage again.
+
+    :func:`entry` turns the cyclic garbage collector off while the command line
+    and the modules a command needs are imported: those objects (module code,
+    numba's registries, about 10^5 of them) live as long as the process, and the
+    collector's passes over them were 0.03 s of a fresh ``evtele run``. Frozen
+    (:func:`gc.freeze`), later passes skip them too.
+    """
+    if args.cmd == "run":
+        import evtele.sim.episode  # noqa: F401  # what cmd_run imports first, before the collector
+
+    gc.freeze()
+    gc.enable()
+
+
+def _fast_exit_ok(cmd: str | None) -> bool:
+    if cmd not in FAST_EXIT_COMMANDS or os.environ.get(FAST_EXIT_ENV, "1") == "0":
+        return False
+    # the interpreter would join these before its atexit handlers; let it
+    main_thread = threading.main_thread()
+    return all(t is main_thread or t.daemon for t in threading.enumerate())
+
+
+def _exit_now(code: int) -> NoReturn:
+    """End the process as the interpreter's exit would, minus freeing every object.
+
+    What an exit must still do is done here: the ``atexit`` handlers
+    (``logging.shutdown``, ``weakref.finalize`` with ``atexit=True`` such as
+    temporary folders, multiprocessing's children, numba's and llvmlite's
+    shutdown hooks) and flushing stdout and stderr. What is skipped is the
+    teardown that follows: freeing every module, numba's and llvmlite's compiled
+    code and the episode's objects, 0.1-0.2 s of a fresh ``evtele run``'s wall
+    time that changes nothing on disk. Should flushing fail (a closed pipe), the
+    interpreter's own exit takes over and reports it as it always does.
+    """
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001 - the interpreter's exit reports it
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001
+        sys.exit(code)
+    os._exit(code & 0xFF)
+
+
+def entry() -> NoReturn:
+    """The ``evtele`` console script, ``python -m evtele`` and ``python -m evtele.cli``.
+
+    :func:`main`, with the start-up's garbage collection deferred (see
+    :func:`_start_up_done`) and, after the commands in :data:`FAST_EXIT_COMMANDS`,
+    a fast exit (see :func:`_exit_now`).
+    """
+    gc.disable()
+    try:
+        code, cmd = _dispatch(sys.argv[1:], _start_up_done)
+    finally:
+        gc.enable()
+    if _fast_exit_ok(cmd):
+        _exit_now(code)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()
