@@ -9,7 +9,9 @@ Figures (best of ``--runs``, since load only ever adds time):
 - ``cold_loop_s``: that run's episode loop (its summary's ``wall_time_s``);
 - ``bare_import_s``: wall time of a fresh ``python -c "import pinocchio, numpy"``;
 - ``startup_overhead_s`` = ``cold_run_s - cold_loop_s - bare_import_s``: what
-  evtele adds to start a run (target <= 0.3 s);
+  evtele adds to start a run (target <= 0.3 s), from the run with the least
+  start-up and the fastest bare import; ``startup_overhead_median_s`` the same
+  from the medians (``--runs`` of each, alternated);
 - ``warm_episode_s``: one episode's loop in a warm process;
 - ``reference_s``: 200,000 calls of ``pinocchio.aba`` on the arm;
 - ``episode_to_reference_ratio`` = ``warm_episode_s / reference_s`` (target:
@@ -19,7 +21,11 @@ Figures (best of ``--runs``, since load only ever adds time):
   CPU episode includes its set-up, a few ms) is printed beside it;
 - the same start-up in CPU seconds, which load inflates far less than wall
   time: ``startup_overhead_cpu_s`` = a fresh ``evtele run``'s CPU minus its
-  loop's CPU minus the bare import's CPU (each measured inside the child).
+  loop's CPU minus the bare import's CPU (the totals as the kernel counts a
+  child's CPU once it has ended, its teardown included; the loop's from inside).
+
+A fresh run is ``python -m evtele.cli run``, which goes through the same entry
+point as the ``evtele`` console script (``evtele.cli.entry``).
 
 The children run without ``PYTHONDONTWRITEBYTECODE``, so that evtele's own
 modules load from ``.pyc`` files as on an installed system (an editable
@@ -35,6 +41,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import time
@@ -65,33 +72,62 @@ def _wall(argv: list[str]) -> tuple[float, str]:
     return wall, out.stdout
 
 
+#: A fresh ``python -m evtele.cli run``, as the wall-time runs start it, that reports
+#: its episode loop's CPU seconds: an import hook wraps ``run_closed_loop`` when
+#: the command line first imports ``evtele.sim.episode`` (so nothing is imported
+#: earlier, or otherwise, than in a plain run), and an ``atexit`` handler, which
+#: runs in the fast exit too, prints them.
 _CPU_CHILD = """
-import json, resource, sys
+import atexit, importlib.abc, importlib.util, json, resource, runpy, sys
 def cpu():
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
-import evtele.sim.episode as ep
-orig, box = ep.run_closed_loop, {}
-def timed(*a, **k):
-    c = cpu(); res = orig(*a, **k); box["loop"] = cpu() - c
-    return res
-ep.run_closed_loop = timed
-from evtele.cli import main
-main(["run"])
-print(json.dumps({"total": cpu(), "loop": box["loop"]}))
+box = {}
+class Hook(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name != "evtele.sim.episode":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        exec_module = spec.loader.exec_module
+        def wrap(mod):
+            exec_module(mod)
+            orig = mod.run_closed_loop
+            def timed(*a, **k):
+                c = cpu(); res = orig(*a, **k); box["loop"] = cpu() - c
+                return res
+            mod.run_closed_loop = timed
+        spec.loader.exec_module = wrap
+        return spec
+sys.meta_path.insert(0, Hook())
+atexit.register(lambda: print("BENCH-LOOP-CPU " + json.dumps(box.get("loop")), flush=True))
+sys.argv = ["evtele", "run"]
+runpy.run_module("evtele.cli", run_name="__main__", alter_sys=True)
 """
-_BARE_CPU = (
-    "import resource, pinocchio, numpy; r = resource.getrusage(resource.RUSAGE_SELF); "
-    "print(r.ru_utime + r.ru_stime)"
-)
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _cpu_startup(py: str) -> tuple[float, float, float]:
-    """(total CPU, loop CPU, bare-import CPU) of a fresh ``evtele run``, from inside."""
+    """(total CPU, loop CPU, bare-import CPU) of a fresh ``evtele run``.
+
+    Totals are the children's CPU as the kernel counts it when they have ended
+    (interpreter start and teardown included, as in the wall time); the loop's
+    from inside the run.
+    """
+    c = _children_cpu()
     _, out = _wall([py, "-c", _CPU_CHILD])
-    d = json.loads(out.strip().splitlines()[-1])
-    _, bare = _wall([py, "-c", _BARE_CPU])
-    return d["total"], d["loop"], float(bare)
+    total = _children_cpu() - c
+    line = [x for x in out.splitlines() if x.startswith("BENCH-LOOP-CPU ")]
+    loop = json.loads(line[-1].split(" ", 1)[1]) if line else None
+    if loop is None:
+        raise SystemExit(f"bench_episode: the CPU run reported no loop:\n{out[-2000:]}")
+    c = _children_cpu()
+    _wall([py, "-c", "import pinocchio, numpy"])
+    return total, float(loop), _children_cpu() - c
 
 
 def reference_s(repeats: int = 3, clock=time.perf_counter) -> float:
@@ -126,8 +162,10 @@ def main() -> None:
         cold.append(wall)
         loops.append(float(m.group(1)))
         print(f"fresh run: {wall:.3f} s wall, loop {loops[-1]:.3f} s; bare import {bare[-1]:.3f} s")
-    i = int(np.argmin(np.asarray(cold) - np.asarray(loops)))
+    beyond = np.asarray(cold) - np.asarray(loops)
+    i = int(np.argmin(beyond))
     overhead = cold[i] - loops[i] - min(bare)
+    overhead_median = float(np.median(beyond) - np.median(bare))
     cpus = [_cpu_startup(py) for _ in range(args.runs)]
     cpu_overhead = min(t - lp - b for t, lp, b in cpus)
     print(
@@ -155,7 +193,8 @@ def main() -> None:
     ratio = min(warm) / ref
     ratio_cpu = min(warm_cpu) / min(refs_cpu)
     print(
-        f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s wall, "
+        f"start-up beyond 'import pinocchio, numpy': {overhead:.3f} s wall "
+        f"(median {overhead_median:.3f} s), "
         f"{cpu_overhead:.3f} CPU s "
         f"(target <= {TARGET_STARTUP_S}); warm loop {min(warm):.3f} s; reference "
         f"({REFERENCE_CALLS} aba calls) {ref:.3f} s; ratio {ratio:.2f} "
@@ -167,6 +206,7 @@ def main() -> None:
         "cold_loop_s": loops[i],
         "bare_import_s": min(bare),
         "startup_overhead_s": overhead,
+        "startup_overhead_median_s": overhead_median,
         "startup_overhead_cpu_s": cpu_overhead,
         "cold_loop_cpu_s": min(lp for _, lp, _ in cpus),
         "warm_episode_s": min(warm),
