@@ -94,14 +94,30 @@ def _arrays(folder: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def test_the_entry_points_fast_exit_writes_the_same_complete_outputs(tmp_path):
+def _frames(can_log: Path) -> list[str]:
+    """The frames of a can.log, without their wall-clock stamp and bus channel name."""
+    text = can_log.read_text()
+    assert text.endswith("\n")  # the last line is complete
+    return [line.split(" ", 2)[2] for line in text.splitlines()]
+
+
+@pytest.mark.parametrize("transport", ["memory", "can"])
+def test_the_entry_points_fast_exit_writes_the_same_complete_outputs(tmp_path, transport):
     """``python -m evtele run --out``, with the fast exit and with the full teardown:
-    the same arrays bit for bit, a complete summary on stdout and on disk, exit 0."""
+    the same arrays bit for bit, a complete summary on stdout and on disk (and the
+    same frames in can.log), exit 0."""
     outs = {}
     for mode in ("1", "0"):
         out = tmp_path / f"fast{mode}"
+        argv = ["run", "--duration", "0.3", "--out", str(out), "--transport", transport]
         r = subprocess.run(
-            [sys.executable, "-m", "evtele", "run", "--duration", "0.3", "--out", str(out)],
+            [
+                sys.executable,
+                "-m",
+                "evtele",
+                *argv,
+                *(["--insecure"] if transport == "can" else []),
+            ],
             capture_output=True,
             text=True,
             timeout=300,
@@ -110,12 +126,14 @@ def test_the_entry_points_fast_exit_writes_the_same_complete_outputs(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
         assert f"results in {out}/" in r.stdout.splitlines()[-1]  # the last line printed
         summary = json.loads((out / "summary.json").read_text())
-        assert summary["n_steps"] == 30
-        outs[mode] = (_arrays(out), summary)
-    (fast, s_fast), (full, s_full) = outs["1"], outs["0"]
+        assert summary["n_steps"] == 30 and summary["transport"] == transport
+        frames = _frames(out / "can.log") if transport == "can" else []
+        outs[mode] = (_arrays(out), summary, frames)
+    (fast, s_fast, f_fast), (full, s_full, f_full) = outs["1"], outs["0"]
     assert fast.keys() == full.keys() and fast
     for k in fast:
         assert fast[k].dtype == full[k].dtype and np.array_equal(fast[k], full[k]), k
+    assert f_fast == f_full and (f_fast or transport == "memory")
     s_fast.pop("wall_time_s"), s_full.pop("wall_time_s")
     assert s_fast == s_full
 
