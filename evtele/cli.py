@@ -854,9 +854,9 @@ def _dispatch(
         parser.print_help(sys.stderr)
         print("evtele: error: give a command, e.g. 'evtele demo' or 'evtele run'", file=sys.stderr)
         return 2, None
-    if on_parsed is not None:
-        on_parsed(args)
     try:
+        if on_parsed is not None:
+            on_parsed(args)
         return int(args.func(args)), args.cmd
     except EvteleError as err:
         print(f"evtele: error: {err}", file=sys.stderr)
