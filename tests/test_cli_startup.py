@@ -11,6 +11,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -229,3 +230,50 @@ def test_the_console_script_and_both_modules_use_the_entry_point():
         "runpy.run_module('evtele.cli', run_name='__main__')"
     )
     assert r.returncode == 0 and r.stdout.startswith("evtele "), r.stderr
+
+
+_KERNEL_MODULE = """
+from evtele._jit import njit
+
+
+@njit(cache=True)
+def plus_one(x):
+    return x + 1.0
+"""
+
+_EXTENSIONS_CHILD = """
+import json, sys
+import numpy as np
+from numba.core import entrypoints
+import evtele._linalg as L
+L.symmetrize(np.eye(3), np.empty((3, 3)))  # cached by the warm-up child
+after_cached = entrypoints._already_initialized
+sys.path.insert(0, sys.argv[1])
+import new_kernel
+value = new_kernel.plus_one(1.0)
+print(json.dumps([after_cached, entrypoints._already_initialized, value]))
+"""
+
+
+def test_numbas_extensions_wait_for_a_compilation(tmp_path):
+    """A kernel loaded from the cache does not run numba's extension entry points
+    (0.01 s of the start-up); a kernel that must be compiled runs them first, as
+    numba does. With ``EVTELE_NUMBA_FAST_LOAD=0``, numba's own order."""
+    (tmp_path / "new_kernel.py").write_text(_KERNEL_MODULE)
+
+    def child(**env: str) -> list:
+        r = subprocess.run(
+            [sys.executable, "-c", _EXTENSIONS_CHILD, str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=_env(**env),
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    child()  # warm-up: evtele's kernel in the cache (a fresh clone compiles it here)
+    shutil.rmtree(tmp_path / "__pycache__", ignore_errors=True)
+    assert child() == [False, True, 2.0]  # new_kernel compiled: extensions first
+    assert child() == [False, False, 2.0]  # new_kernel from its cache: none
+    assert child(EVTELE_NUMBA_FAST_LOAD="0") == [True, True, 2.0]
