@@ -370,6 +370,7 @@ def test_a_bursty_link_starts_in_the_good_state():
     ],
 )
 def test_link_settings_refuse(kw):
+    kw = dict(kw)  # the parameter is shared by every run of the test in a process
     kind = kw.pop("kind", "timed")
     with pytest.raises(ConfigError):
         LinkSettings(kind, **kw)
