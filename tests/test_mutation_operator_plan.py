@@ -1,9 +1,12 @@
-"""When a decided policy can take effect (``OperatorNode._plan``): over a timed link a
-constant-gain policy (one row, eq. 8) goes as one message that takes effect once it can
-have arrived, and holds from there on.
+"""When a decided policy can take effect (``OperatorNode._plan``) and what a decision
+records (``ControlDecision``): over a timed link a constant-gain policy (one row, eq. 8)
+goes as one message that takes effect once it can have arrived, and holds from there on;
+each decision reports its step, whether it sent, d_ctrl after it, J of what the robot
+runs, the solver's iterations, and the operator counts what it sent.
 
 Written against the survivors of ``make mutation`` in ``evtele/nodes/operator_node.py``
-(docs/MUTATION.md). KF + LQR on the double integrator, a few steps, the memory transport.
+(docs/MUTATION.md). KF + LQR on the double integrator, and the arm: a few steps each,
+the memory transport.
 """
 
 from __future__ import annotations
@@ -11,7 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evtele.robot import SHIPPED_ROBOTS_DIR
+from evtele.sim.episode import build_setup
 from evtele.sim.linear import build_linear_setup, double_integrator
+from evtele.sim.task import load_task
 from evtele.transport.link import LinkSettings
 from evtele.wire import PolicyMsg
 
@@ -57,3 +63,40 @@ def test_a_constant_gain_policy_goes_as_one_message_from_when_it_can_arrive(late
     assert op.timeline.policy_at(dec.k_valid + 1000) is not None
     if dec.k_valid > 0:
         assert op.timeline.policy_at(dec.k_valid - 1) is None
+
+
+def test_a_linear_operators_decisions_are_not_failed_replans_and_report_no_iterations():
+    op = _setup(LinkSettings("timed", latency_s=0.02)).operator
+    first = op.step(0, (), decide=True).decision
+    for k in range(1, 20):
+        op.step(k)
+    second = op.step(20, (), decide=True).decision
+    for dec in (first, second):
+        assert not dec.replan_failed and dec.iterations == 0
+    assert first.gamma and first.k == 0 and second.k == 20
+    assert op.counters.sent == 1 + second.gamma
+
+
+ARM = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
+
+
+@pytest.mark.parametrize("delta_ctrl", [0.0, 1e9])
+def test_each_decision_records_what_it_did(delta_ctrl):
+    """delta_ctrl = 0: every decision sends, and counts; 1e9: only the first (d = inf)."""
+    task = load_task(ARM).with_overrides(duration_s=1.0, delta_ctrl=delta_ctrl)
+    op = build_setup(task, 0).operator
+    decisions = []
+    for k in range(0, 16):
+        st = op.step(k, (), decide=k % 5 == 0)
+        if st.decision is not None:
+            decisions.append(st.decision)
+    assert [d.k for d in decisions] == [0, 5, 10, 15]
+    sent = [d for d in decisions if d.gamma]
+    assert op.counters.sent == len(sent) == (4 if delta_ctrl == 0.0 else 1)
+    for d in decisions:
+        assert d.iterations >= 1 and not d.replan_failed
+        if d.gamma:  # pi~ is the policy sent: nothing left between them
+            assert d.d_after == 0.0 and d.J_exec == d.J_new and d.k_valid == d.k
+        else:
+            assert d.d_after == d.d_trigger > 0.0 and d.k_valid == -1
+            assert np.isfinite(d.J_exec) and d.J_exec != d.J_new
