@@ -113,3 +113,21 @@ def test_an_open_desync_is_closed_unresolved_at_the_end_and_only_once(setup):
     rn.close_events(41)
     assert rn.desync_events == [DesyncEvent("robot", 0, 40, False)]
     assert not rn.in_desync
+
+
+def test_the_robot_counts_what_it_sends_and_which_are_retransmissions(setup):
+    """delta_est = 0: an estimate at every step; without receipts each after the first is
+    sent while an earlier one is unconfirmed (a retransmission)."""
+    rn = setup.robot
+    flags = []
+    for k in range(6):
+        st = rn.sense(k, setup.plant.measure(k), [])
+        assert st.gamma and len(st.outbox) == 1
+        flags.append(st.retransmission)
+        rn.propagate(rn.applied_input(k))
+    assert flags == [False] + [True] * 5
+    assert rn.counters.sent == 6 and rn.counters.retransmissions == 5
+    quiet = build_setup(load_task(TASK).with_overrides(duration_s=1.0, delta_est=1e9), 0)
+    st = quiet.robot.sense(0, quiet.plant.measure(0), [])
+    assert not st.gamma and not st.retransmission and st.outbox == ()
+    assert quiet.robot.counters.sent == 0
