@@ -59,11 +59,11 @@ def _order(got) -> list[tuple[str, int]]:
 
 # ----------------------------------------------------------------------- frames
 @pytest.mark.parametrize("fd", [False, True])
-@pytest.mark.parametrize("blocksize", [0, 3])
+@pytest.mark.parametrize("blocksize", [0, 3, 4])
 def test_the_frames_of_a_message_are_its_iso_tp_frames_and_flow_control(fd, blocksize):
     link = _timed({"fd": fd, "blocksize": blocksize})
     prof = IsoTpProfile(fd=fd, blocksize=blocksize)
-    sizes = [*range(1, 200), 300, 4094, 4095, 4096, 4097]
+    sizes = [*range(1, 200), 300, *range(4090, 4160)]
     for side, kind, data_id, fc_id in (
         ("robot", "estimate", ids.EST_DATA, ids.EST_FC),
         ("operator", "policy", ids.CTRL_DATA, ids.CTRL_FC),
@@ -186,6 +186,7 @@ def test_without_acks_no_ack_frames_and_the_log_rows_say_who_sent_what():
     ideal.submit("operator", [_est_receipt(0)], 0.1)
     assert ideal.log.side == ["robot", "operator"] and ideal.log.frames == [0, 0]
     assert ideal.log.sent_s == ideal.log.delivered_s == [0.0, 0.1]
+    assert ideal.stats(1.0)["frames_lost"] == 0 and ideal.stats(1.0)["link_bus_time_s"] == 0.0
 
 
 # ----------------------------------------------------------------- queue order
@@ -218,11 +219,11 @@ def test_a_segment_whose_steps_are_past_goes_after_the_one_in_force_before_later
     link = _timed()
     k = 29  # 29 * 0.01 / 0.01 is 28.999999999999996 in floats: the step is still 29
     t = k * TS
-    link.submit("operator", [_policy(100, 40)], t)  # under way: keeps the bus
-    link.collect("robot", t + 1e-6)
+    link.submit("operator", [_policy(100, 40)], t - 0.001)  # under way: keeps the bus
+    link.collect("robot", t - 0.001 + 1e-6)
     expired, expired_late = _policy(24, 5), _policy(20, 5)  # ends at 29; ended at 25
-    link.submit("operator", [_policy(31, 5), _policy(29, 5), expired, _policy(30, 1)], t + 1e-6)
-    link.submit("operator", [expired_late], t + 2e-6)
+    link.submit("operator", [_policy(31, 5), _policy(29, 5), expired, _policy(30, 1)], t)
+    link.submit("operator", [expired_late], t)
     got = link.collect("robot", t + 2.0)
     assert _order(got) == [("p", 100), ("p", 29), ("p", 24), ("p", 20), ("p", 30), ("p", 31)]
 
@@ -237,8 +238,9 @@ def test_a_resend_is_coalesced_only_with_a_queued_copy_and_others_still_go():
     got = link.collect("robot", 2.0)
     assert _order(got) == [("p", 0), ("p", 300), ("p", 301)]
     est = _est()
-    link.submit("robot", [est, est], 2.0)  # estimates are never merged
-    assert len(link.collect("operator", 3.0)) == 2
+    link.submit("robot", [est, est], 2.0)  # estimates are never merged ...
+    link.submit("robot", [est], 2.0)  # ... not even with a copy waiting in the queue
+    assert len(link.collect("operator", 3.0)) == 3 and link.coalesced == 2
 
 
 # -------------------------------------------------------------------- timing
@@ -268,6 +270,25 @@ def test_a_message_is_collected_at_the_instant_it_arrives():
     arrive = link.log.delivered_s[0]
     assert arrive > t
     assert len(link.collect("operator", arrive)) == 1
+
+
+def test_a_frame_due_at_the_instant_of_a_collect_competes_with_what_is_sent_then():
+    """No latency: the policy arrives as its last frame ends, at t; the robot's link-layer
+    ack is due then too, and must lose to the estimate the robot sends at t (0x110 beats
+    0x122), not be put on the bus by the collect at t."""
+    link = _timed()
+    link.submit("operator", [_policy(0, 1)], 0.0)
+    step = 1e-4
+    while math.isnan(link.log.delivered_s[0]):  # until its last frame has started
+        step += 1e-4
+        assert not link.collect("robot", step)
+    t = link.log.delivered_s[0]
+    assert t > step
+    assert len(link.collect("robot", t)) == 1
+    link.submit("robot", [_est(0)], t)
+    link.collect("operator", 1.0)
+    n = link.transport.wire_size(_est())
+    assert link.log.delivered_s[1] == pytest.approx(t + link.message_time_s(n), rel=1e-12)
 
 
 def test_jitter_is_drawn_in_its_window_and_the_draws_follow_the_seed():
@@ -302,23 +323,28 @@ def _blocked_start(link: TimedLink, side: str) -> float:
         ("fc", False, True, 2),
         ("cf", False, False, None),  # blocksize 0: the rest of the message still goes
         ("cf-block", False, True, 2 + 3),  # blocksize 3: the rest of its block, then N_Bs
+        ("cf-block-end", False, True, 2 + 3),  # the block's last CF: its FC is the next frame
     ],
 )
 def test_what_a_lost_frame_costs_its_message_and_its_sender(
     monkeypatch, lost, delivered, blocked, frames_sent
 ):
     n_bs = 0.1
-    link = _timed({"blocksize": 3 if lost == "cf-block" else 0}, n_bs_s=n_bs, loss=0.5)
+    link = _timed({"blocksize": 3 if lost.startswith("cf-block") else 0}, n_bs_s=n_bs, loss=0.5)
     msg = _est(0) if lost == "sf" else _policy(0, 5)
     if lost == "sf":
         msg = _receipt(0)
     side = "robot" if lost == "sf" else "operator"
-    _script(link, monkeypatch, {{"sf": 0, "ff": 0, "fc": 1, "cf": 2, "cf-block": 2}[lost]})
+    _script(
+        link,
+        monkeypatch,
+        {{"sf": 0, "ff": 0, "fc": 1, "cf": 2, "cf-block": 2, "cf-block-end": 4}[lost]},
+    )
     n = link.transport.wire_size(msg)
     link.submit(side, [msg], 0.0)
     frame = link._time_of(8)
     link.collect("robot" if side == "operator" else "operator", 3 * frame - 1e-9)
-    if lost.startswith("cf"):
+    if lost in ("cf", "cf-block"):
         # just after the lost CF: lead_s sees what is left of the (shortened) transfer
         left = (frames_sent or link.frames_per_message(n)) - 3
         busy = link._bus_free_s - 3 * frame + 1e-9
