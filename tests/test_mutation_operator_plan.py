@@ -14,6 +14,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evtele.control.policies import AffinePolicy
+from evtele.nodes.convert import policy_msg
+from evtele.policy_codec import make_encoding
 from evtele.robot import SHIPPED_ROBOTS_DIR
 from evtele.sim.episode import build_setup
 from evtele.sim.linear import build_linear_setup, double_integrator
@@ -100,3 +103,40 @@ def test_each_decision_records_what_it_did(delta_ctrl):
         else:
             assert d.d_after == d.d_trigger > 0.0 and d.k_valid == -1
             assert np.isfinite(d.J_exec) and d.J_exec != d.J_new
+
+
+def _sent_size(op, encoding: str, k: int, a: int) -> int:
+    """Bytes of the policy designed at ``k``, from step ``a`` on, written in ``encoding``."""
+    res = op.controller.last_result
+    new, xs = res.policy, np.asarray(res.xs)
+    F, r = np.asarray(new.F), np.asarray(new.r)
+    part = AffinePolicy(a, F[a - k :], r[a - k :], new.u_min, new.u_max)
+    if encoding == "full":
+        return op.encoded_size(policy_msg(part))
+    ref = xs[a - k : a - k + part.horizon]
+    return op.encoded_size(op.codec.preview(policy_msg(part, x_ref=ref), make_encoding(encoding)))
+
+
+@pytest.mark.parametrize("encoding", ["full", "knots16", "knots8z"])
+def test_a_whole_policy_takes_effect_after_the_lead_of_its_part_as_it_will_be_sent(encoding):
+    """Whole policies on a timed link: the lead is that of the whole designed policy, then
+    that of its part from there on, each sized as it goes on the wire (a compact one
+    encoded around its nominal states), and the message sent starts at k_valid."""
+    task = load_task(ARM).with_overrides(duration_s=1.0, policy_encoding=encoding)
+    link = LinkSettings("timed", latency_s=0.02, segment_steps=0)
+    op = build_setup(task, 0, link=link).operator
+    seen = 0
+    for k in range(0, 11):
+        st = op.step(k, (), decide=k % 5 == 0)
+        dec = st.decision
+        if dec is None or not dec.gamma:
+            continue
+        new = op.controller.last_result.policy
+        lead = op.lead_steps(k, _sent_size(op, encoding, k, k))
+        assert 0 < lead < new.horizon
+        assert dec.k_valid == k + op.lead_steps(k, _sent_size(op, encoding, k, k + lead)), k
+        (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+        assert msg.k0 == dec.k_valid and msg.encoding == encoding
+        assert dec.bytes_sent == op.encoded_size(msg) == _sent_size(op, encoding, k, dec.k_valid)
+        seen += 1
+    assert seen >= 1
