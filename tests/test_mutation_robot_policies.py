@@ -131,3 +131,17 @@ def test_the_robot_counts_what_it_sends_and_which_are_retransmissions(setup):
     st = quiet.robot.sense(0, quiet.plant.measure(0), [])
     assert not st.gamma and not st.retransmission and st.outbox == ()
     assert quiet.robot.counters.sent == 0
+
+
+def test_without_a_policy_the_watchdog_applies_the_safe_action_and_says_why(setup):
+    rn = setup.robot
+    assert rn.watchdog is not None and rn.safe_action is not None
+    u = rn.applied_input(0)  # nothing received yet
+    assert rn.watchdog_reason == "no_policy"
+    np.testing.assert_array_equal(u, rn.safe_action(rn.p_hat.mean))
+    rn.receive(0, [_seg(0, 5, r=0.5)])
+    u = rn.applied_input(1)
+    assert rn.watchdog_reason is None
+    np.testing.assert_allclose(u, 0.5)  # F = 0: the policy's offset
+    rn.applied_input(7)  # past its last step (no gap on the ideal link)
+    assert rn.watchdog_reason == "policy_ended"
