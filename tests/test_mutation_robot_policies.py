@@ -145,3 +145,6 @@ def test_without_a_policy_the_watchdog_applies_the_safe_action_and_says_why(setu
     np.testing.assert_allclose(u, 0.5)  # F = 0: the policy's offset
     rn.applied_input(7)  # past its last step (no gap on the ideal link)
     assert rn.watchdog_reason == "policy_ended"
+    rn.watchdog = None  # without a watchdog no step is the safe action's
+    rn.applied_input(8)
+    assert rn.watchdog_reason is None
