@@ -86,13 +86,21 @@ ARM = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
 @pytest.mark.parametrize("delta_ctrl", [0.0, 1e9])
 def test_each_decision_records_what_it_did(delta_ctrl):
     """delta_ctrl = 0: every decision sends, and counts; 1e9: only the first (d = inf)."""
-    task = load_task(ARM).with_overrides(duration_s=1.0, delta_ctrl=delta_ctrl)
+    task = load_task(ARM).with_overrides(
+        duration_s=1.0, delta_ctrl=delta_ctrl, policy_encoding="full"
+    )
     op = build_setup(task, 0).operator
     decisions = []
     for k in range(0, 16):
         st = op.step(k, (), decide=k % 5 == 0)
         if st.decision is not None:
             decisions.append(st.decision)
+            sent_now = [m for m in st.outbox if isinstance(m, PolicyMsg) and m.k0 == k]
+            # the ideal link: one whole policy, no segment header, its bytes counted
+            assert len(sent_now) == st.decision.gamma
+            for m in sent_now:
+                assert m.origin is None and m.k0 == k
+                assert st.decision.bytes_sent == op.encoded_size(m)
     assert [d.k for d in decisions] == [0, 5, 10, 15]
     sent = [d for d in decisions if d.gamma]
     assert op.counters.sent == len(sent) == (4 if delta_ctrl == 0.0 else 1)
