@@ -15,7 +15,10 @@ import pytest
 
 from evtele.policy_codec import make_encoding
 from evtele.wire import (
+    HEADER_SIZE,
+    AckMsg,
     Codec,
+    EstimateMsg,
     MsgType,
     PolicyMsg,
     ReceiptMsg,
@@ -95,3 +98,57 @@ def test_sized_preview_announces_the_bytes_encode_writes(rng, origin, name):
     assert sent.k0 == 3 and sent.origin == origin
     assert size == len(codec.encode(sent, 5)) == codec.encoded_size(sent)
     assert (sent.encoding == "full") == (name == "full")
+
+
+# ------------------------------------------------ refusals and their reasons
+def _reseal(body: bytes) -> bytes:
+    """``body`` with a valid CRC-32 (PROTOCOL.md section 7: little-endian, over all before)."""
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def _cases():
+    codec = Codec()
+    ack = codec.encode(AckMsg(ESTIMATE, 9))
+    rc = codec.encode(ReceiptMsg(POLICY, 10, 10, ADOPTED, 3), 7)
+    est = codec.encode(EstimateMsg(2, np.zeros(4), np.eye(4)), 5)
+    seg = codec.encode(PolicyMsg(0, np.zeros((2, 2, 4)), np.zeros((2, 2)), 4), 6)
+    assert _reseal(rc[:-4]) == rc  # the CRC as the spec writes it
+    status_bad = bytearray(rc[:-4])
+    status_bad[4] = 9  # section 6a: byte 4 is the status
+    reserved_bad = bytearray(rc[:-4])
+    reserved_bad[5] = 1
+    type_bad = bytearray(est[:-4])
+    type_bad[1] = 0x7E
+    return [
+        ("ack too long", _reseal(ack[:-4] + b"\0"), "oversized"),
+        ("receipt too short", _reseal(rc[:-5]), "truncated"),
+        ("receipt too long", _reseal(rc[:-4] + b"\0"), "oversized"),
+        ("receipt status", _reseal(bytes(status_bad)), "type"),
+        ("receipt byte 5", _reseal(bytes(reserved_bad)), "reserved"),
+        ("unknown type", _reseal(bytes(type_bad)), "type"),
+        ("estimate header", _reseal(est[: HEADER_SIZE - 1]), "truncated"),
+        ("segment header", _reseal(seg[:17]), "truncated"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_each_malformed_message_is_refused_for_its_reason(case):
+    name, data, reason = _cases()[case]
+    with pytest.raises(WireFormatError) as err:
+        Codec().decode(data)
+    assert err.value.reason == reason, name
+    assert str(err.value)  # and says what is wrong
+
+
+def test_what_cannot_be_encoded_is_refused_as_its_type_and_bad_integers_as_dims():
+    codec = Codec()
+    for call in (lambda: codec.encode(object(), 0), lambda: codec.encoded_size(object())):
+        with pytest.raises(WireFormatError) as err:
+            call()
+        assert err.value.reason == "type" and "object" in str(err.value)
+    with pytest.raises(WireFormatError) as err:
+        ReceiptMsg(POLICY, 1.5, 1)
+    assert err.value.reason == "dims" and "step must be an integer" in str(err.value)
+    with pytest.raises(WireFormatError) as err:
+        codec.encode(EstimateMsg(2, np.zeros(4), np.eye(4)), 0x10000)
+    assert err.value.reason == "dims" and "seq" in str(err.value)
