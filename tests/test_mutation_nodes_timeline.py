@@ -55,3 +55,32 @@ def test_a_copy_keeps_the_segment_added_last_and_is_independent():
     assert cp.segments == tl.segments
     cp.add(9, 9, 9, _pol(9, 5, 3.0))
     assert len(cp) == 3 and len(tl) == 2 and tl.last.origin == 0
+
+
+def _rule(segs, k):
+    """By brute force: of the segments in force by ``k``, the newest origin's that starts
+    last (the rule of evtele/nodes/timeline.py)."""
+    live = [s for s in segs if s.k_sw <= k]
+    if not live:
+        return None
+    newest = max(s.origin for s in live)
+    return max((s for s in live if s.origin == newest), key=lambda s: (s.k0, s.k_sw))
+
+
+def test_segments_added_out_of_order_between_questions_follow_the_rule():
+    """The robot asks which segment is in force at every step while segments keep
+    arriving, late or early, out of order: the answer after each arrival is the rule's."""
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        tl = PolicyTimeline(NU)
+        segs = []
+        k0s = rng.permutation(12)[: int(rng.integers(3, 9))] * 5
+        for k0 in k0s:
+            origin = int(rng.integers(0, 2)) * 100
+            k_sw = int(k0) + int(rng.integers(0, 8))
+            segs.append(tl.add(origin, int(k0), k_sw, _pol(int(k0), 5, float(k0))))
+            for k in range(0, 70, 3):
+                assert tl.segment_at(k) == _rule(segs, k), (
+                    k,
+                    [(s.origin, s.k0, s.k_sw) for s in segs],
+                )
