@@ -44,6 +44,7 @@ def test_by_default_a_whole_policy_goes_again_after_50_steps_without_a_receipt(p
     assert not op.policy_in_flight(0)  # nothing sent yet
     st = op.step(0, decide=True)
     assert st.decision is not None and st.decision.gamma
+    assert st.decision.bytes_sent == 0  # no encoded_size given: no sizes known
     assert _policies(st) == [(0, 100, None)]  # one message, no segments
     assert op.policy_in_flight(0)
     resent = [k for k in range(1, 60) if _policies(op.step(k))]

@@ -114,6 +114,7 @@ def test_a_policy_that_would_arrive_only_at_its_end_is_not_sent(parts):
     st = op.step(0, decide=True)
     d = st.decision
     assert d is not None and not d.gamma and d.k_valid == -1 and d.bytes_sent == 0
+    assert np.isnan(d.J_exec)  # the robot runs nothing the operator sent
     assert not [m for m in st.outbox if isinstance(m, PolicyMsg)] and len(op.timeline) == 0
     x = np.array(st.p_check.mean)
     assert d.J_new == float(parts.controller.cost_of(parts.controller.last_result.policy, 0, x))
@@ -150,3 +151,23 @@ def test_the_sigma_point_trigger_decides_on_a_segmented_link(segmented):
     assert np.isfinite(d["sigma_points"].d_trigger)
     assert d["sigma_points"].d_trigger != d["nominal"].d_trigger
     assert d["sigma_points"].k_valid == d["nominal"].k_valid
+
+
+def test_a_whole_policy_that_arrives_before_its_first_step_is_waited_for_from_that_step():
+    """On the timed link with compact encodings, a replan's policy can arrive before the
+    step it takes effect at (its lead was sized as knots16z; it went smaller): its receipt
+    is due a timeout after its first step, not after its arrival."""
+    task = load_task(TASK).with_overrides(duration_s=1.0)
+    op = build_setup(task, 0, link=LinkSettings("timed", latency_s=0.02)).operator
+    assert op.segment_steps == 0
+    resent: list[int] = []
+    for k in range(0, 60):
+        st = op.step(k, decide=k in (0, 20))
+        if k == 20:
+            d = st.decision
+            assert d is not None and d.gamma
+            arrival = k + op.lead_steps(k, d.bytes_sent)
+            assert d.k_valid > arrival  # the case in question
+        elif k > 20:
+            resent += [k for m in st.outbox if isinstance(m, PolicyMsg) and m.k0 == d.k_valid]
+    assert resent[0] == d.k_valid + op.receipt_timeout
