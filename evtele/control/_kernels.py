@@ -669,3 +669,45 @@ def box_unscale(y, D, lower, upper, lo_s, clamped, x):  # pragma: no cover - com
             elif v > upper[i]:
                 v = upper[i]
             x[i] = v
+
+
+@njit(cache=True)
+def box_settle(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs, kkt_tol):  # pragma: no cover
+    """:func:`box_polish` of a ProxSuite point, with a rule that leaves its last bits out.
+
+    ProxSuite's point differs in its last bits from one process to another
+    (its vectorised reductions start where its own buffers happen to be
+    aligned), and so does its KKT residual. :func:`box_polish` keeps
+    whichever of that point and the exact solve of its clamped set has the
+    smaller residual, a choice between two numbers of order 1e-16 that the
+    process decided. Here the exact solve is kept whenever it is feasible
+    and within ``kkt_tol``: the result is then a function of the clamped set
+    alone (marked with a margin of 1e-9, against differences of a few ulps).
+    Otherwise as :func:`box_polish`. Returns ``(kkt, polished)``.
+    """
+    n = y.shape[0]
+    _mark_clamped(H, g, lo, hi, y, clamped)
+    k0 = _kkt(H, g, lo, hi, y)
+    for i in range(n):
+        if clamped[i]:
+            yp[i] = lo[i] if y[i] - lo[i] < hi[i] - y[i] else hi[i]
+        else:
+            yp[i] = 0.0
+    for i in range(n):
+        s = -g[i]
+        for j in range(n):
+            if clamped[j]:
+                s -= H[i, j] * yp[j]
+        rhs[i] = s
+    if not _free_solve(H, clamped, rhs, yp, Hf, Lf, col):
+        return k0, False
+    for i in range(n):
+        if yp[i] < lo[i] or yp[i] > hi[i]:
+            return k0, False
+    k1 = _kkt(H, g, lo, hi, yp)
+    if k1 <= kkt_tol or k1 <= k0:
+        for i in range(n):
+            y[i] = yp[i]
+        _mark_clamped(H, g, lo, hi, y, clamped)
+        return k1, True
+    return k0, False

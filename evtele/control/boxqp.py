@@ -11,8 +11,11 @@ solver (``proxsuite.proxqp.dense``, box constraints only), then
 
 1. identifies the clamped controls (at a bound, gradient pushing outwards);
 2. polishes: re-solves the free controls exactly, ``H_ff du_f = -(g_f + H_fc du_c)``,
-   and keeps the polished point if it satisfies the KKT conditions at
-   least as well (this removes ProxSuite's residual of ~``eps_abs``);
+   and keeps the polished point if it is feasible and passes the KKT test
+   of step 3, or satisfies the KKT conditions at least as well as
+   ProxSuite's (this removes ProxSuite's residual of ~``eps_abs``, and its
+   last bits, which vary from process to process:
+   :func:`~evtele.control._kernels.box_settle`);
 3. checks the KKT conditions (:func:`kkt_residual`, on the scaled QP, see
    :meth:`BoxQP.solve`) and raises
    :class:`~evtele.errors.SolverError` if they do not hold.
@@ -172,8 +175,20 @@ class BoxQP:
                 raise SolverError(f"ProxSuite failed on a box QP of size {n} ({err})") from err
             res = qp.results
             np.clip(res.x, lo_s, hi_s, out=y)
-            kkt, polished = kern.box_polish(
-                Hs, gs, lo_s, hi_s, y, clamped, self._yp, self._Hf, self._Lf, self._col, self._rhs
+            # the exact solve of the clamped set whenever it passes: not ProxSuite's last bits
+            kkt, polished = kern.box_settle(
+                Hs,
+                gs,
+                lo_s,
+                hi_s,
+                y,
+                clamped,
+                self._yp,
+                self._Hf,
+                self._Lf,
+                self._col,
+                self._rhs,
+                self.kkt_tol,
             )
             if kkt <= self.kkt_tol or not warm:
                 break
