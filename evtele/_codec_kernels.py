@@ -31,52 +31,75 @@ _MARGIN = 1e-12
 
 
 @njit(cache=True)
-def _fits(series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor):  # pragma: no cover - compiled
-    """FITS, FAILS or UNSURE for the segment ``[a, b]`` (the reference's ``fits``)."""
+def _fits(
+    series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d
+):  # pragma: no cover - compiled
+    """FITS, FAILS or UNSURE for the segment ``[a, b]`` (the reference's ``fits``).
+
+    ``rmax [t, j]``: the largest ``|series[a .. a+t, j]|`` (filled by the caller); ``w``,
+    ``E``, ``X``, ``thr``, ``d``: scratch. Each comparison is made with the same
+    operations on the same numbers whatever the order; the result does not
+    depend on the order either (FAILS if any comparison of a part fails,
+    UNSURE if none fails and one is too close to call), so the loops run
+    row by row, the middle row first (where a segment that fails mostly does).
+    """
     L = b - a + 1
     denom = float(b - a)
+    for t in range(L):
+        w[t] = t / denom
     unsure = False
-    # 1. every gain and nominal input within tol of its largest magnitude on the segment
     for j in range(n_rel):
-        m = 0.0
-        for t in range(L):
-            v = abs(series[a + t, j])
-            if v > m:
-                m = v
+        m = rmax[L - 1, j]
         ref = m if m > floor[j] else floor[j]
-        thr = tol * ref
+        thr[j] = tol * ref
+        d[j] = series[b, j] - series[a, j]
+    # the middle row first: a failing segment mostly fails there (any failure decides)
+    t = L // 2
+    wt = w[t]
+    for j in range(n_rel):
         s0 = series[a, j]
-        d = series[b, j] - s0
-        for t in range(L):
-            dw = d * (t / denom)
-            e = abs((s0 + dw) - series[a + t, j])
-            gap = e - thr
-            near = _MARGIN * (abs(s0) + abs(dw) + abs(series[a + t, j]) + thr)
+        dw = d[j] * wt
+        st = series[a + t, j]
+        e = abs((s0 + dw) - st)
+        if e - thr[j] > _MARGIN * (abs(s0) + abs(dw) + abs(st) + thr[j]):
+            return FAILS
+    for t in range(L):
+        wt = w[t]
+        for j in range(n_rel):
+            s0 = series[a, j]
+            dw = d[j] * wt
+            st = series[a + t, j]
+            e = abs((s0 + dw) - st)
+            gap = e - thr[j]
+            near = _MARGIN * (abs(s0) + abs(dw) + abs(st) + thr[j])
             if gap > near:
                 return FAILS
-            if not gap < -near:  # close to the tolerance, or not a number
+            if not gap < -near:
                 unsure = True
     if unsure:
         return UNSURE
-    # 2. the nominal-state error, through the gains, within tol of the largest nominal input
+    for t in range(L):
+        wt = w[t]
+        for j in range(nx):
+            c = n_rel + j
+            s0 = series[a, c]
+            dw = (series[b, c] - s0) * wt
+            st = series[a + t, c]
+            e = (s0 + dw) - st
+            E[t, j] = e
+            X[t, j] = abs(e) + abs(s0) + abs(dw) + abs(st)
     for i in range(nu):
-        m = 0.0
-        for t in range(L):
-            v = abs(series[a + t, nF + i])
-            if v > m:
-                m = v
+        m = rmax[L - 1, nF + i]
         u_thr = tol * (m if m > u_floor else u_floor)
         for t in range(L):
             du = 0.0
             bound = 0.0
+            row = a + t
+            base = i * nx
             for j in range(nx):
-                c = n_rel + j
-                s0 = series[a, c]
-                dw = (series[b, c] - s0) * (t / denom)
-                e = (s0 + dw) - series[a + t, c]
-                g = series[a + t, i * nx + j]
-                du += g * e
-                bound += abs(g) * (abs(e) + abs(s0) + abs(dw) + abs(series[a + t, c]))
+                g = series[row, base + j]
+                du += g * E[t, j]
+                bound += abs(g) * X[t, j]
             gap = abs(du) - u_thr
             near = _MARGIN * (bound + u_thr)
             if gap > near:
@@ -87,22 +110,45 @@ def _fits(series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor):  # pragma: no c
 
 
 @njit(cache=True)
+def _running_max(series, a, filled, rows, n_rel, rmax):  # pragma: no cover - compiled
+    """``rmax[t, j] = max(|series[a .. a+t, j]|)`` for ``filled <= t < rows``, ``j < n_rel``
+    (the reference's largest magnitude on a segment from ``a``, one row at a time: the
+    same comparisons, so the same number); returns the rows now filled."""
+    for t in range(filled, rows):
+        for j in range(n_rel):
+            v = abs(series[a + t, j])
+            m = rmax[t - 1, j] if t > 0 else 0.0
+            rmax[t, j] = v if v > m else m
+    return max(filled, rows)
+
+
+@njit(cache=True)
 def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: no cover
     """Greedy knots of ``series [M, S]`` into ``knots [M]``; returns their number, or -1
     if a comparison was too close to call (then use the numpy reference)."""
     M = series.shape[0]
     nF = nu * nx
     n_rel = nF + nu
+    cap = min(M, 0x10000)
+    rmax = np.empty((cap, n_rel))
+    w = np.empty(cap)
+    E = np.empty((cap, nx))
+    X = np.empty((cap, nx))
+    thr = np.empty(n_rel)
+    d = np.empty(n_rel)
     knots[0] = 0
     n = 1
     a = 0
     while a < M - 1:
         last = min(M - 1, a + 0xFFFF)
+        filled = 0  # rows of rmax (maxima from a) filled, up to the longest segment tried
         good = a + 1
         step = 1
         hi = -1
         while good + step <= last:
-            r = _fits(series, a, good + step, tol, nF, n_rel, nu, nx, floor, u_floor)
+            b = good + step
+            filled = _running_max(series, a, filled, b - a + 1, n_rel, rmax)
+            r = _fits(series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d)
             if r == UNSURE:
                 return -1
             if r == FAILS:
@@ -112,7 +158,8 @@ def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: 
         hi = min(good + step, last)
         while good < hi:
             mid = (good + hi + 1) // 2
-            r = _fits(series, a, mid, tol, nF, n_rel, nu, nx, floor, u_floor)
+            filled = _running_max(series, a, filled, mid - a + 1, n_rel, rmax)
+            r = _fits(series, a, mid, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d)
             if r == UNSURE:
                 return -1
             if r == FITS:
