@@ -228,3 +228,67 @@ def from_knots_kernel(values, knots, nu, nx, F, r):  # pragma: no cover - compil
             r[t, i] = acc
             finite = finite and math.isfinite(acc)
     return finite
+
+
+@njit(cache=True)
+def pack_blocks_kernel(values, bits, block, offsets, steps, delta):  # pragma: no cover
+    """The integer layouts' numbers of :func:`evtele.policy_codec._pack_knots_reference`:
+    per series ``c`` and block ``kb`` of ``block`` knots its float32 ``offsets [S, nb]`` and
+    ``steps [S, nb]``, and the wrapped differences ``delta [S, N]`` of the levels, from
+    ``values [N, S]``; the reference's operations on each element.
+
+    Returns 1; 0 if an offset or step is not finite in float32 (the caller refuses the
+    policy, as the reference does); -1 if a value is not finite or a block holds both
+    zeros (the minimum of ``0.0`` and ``-0.0`` is the one numpy's loop picks: the caller
+    runs the reference).
+    """
+    N, S = values.shape
+    levels = (1 << bits) - 1
+    nb = offsets.shape[1]
+    finite = True
+    for c in range(S):
+        q_prev = 0
+        for kb in range(nb):
+            r0 = kb * block
+            r1 = min(N, r0 + block)
+            lo = values[r0, c]
+            hi = lo
+            pos_zero = False
+            neg_zero = False
+            for r in range(r0, r1):
+                v = values[r, c]
+                if not math.isfinite(v):
+                    return -1
+                if v == 0.0:
+                    if math.copysign(1.0, v) < 0.0:
+                        neg_zero = True
+                    else:
+                        pos_zero = True
+                if v < lo:
+                    lo = v
+                if v > hi:
+                    hi = v
+            if pos_zero and neg_zero:
+                return -1
+            o = np.float32(lo)
+            if np.float64(o) > lo:
+                o = np.nextafter(o, np.float32(-np.inf))
+            s = np.float32((hi - np.float64(o)) / levels)
+            if np.float64(s) * levels + np.float64(o) < hi:
+                s = np.nextafter(s, np.float32(np.inf))
+            offsets[c, kb] = o
+            steps[c, kb] = s
+            if not (math.isfinite(o) and math.isfinite(s)):
+                finite = False
+            of = np.float64(o)
+            sd = np.float64(s)
+            for r in range(r0, r1):
+                qf = np.rint((values[r, c] - of) / sd) if sd > 0 else 0.0
+                if qf < 0.0:
+                    qf = 0.0
+                elif qf > levels:
+                    qf = float(levels)
+                q = int(qf)
+                delta[c, r] = (q - q_prev) & levels
+                q_prev = q
+    return 1 if finite else 0

@@ -319,7 +319,32 @@ def clear_knot_cache() -> None:
 
 
 def _pack_knots(values: np.ndarray, knots: np.ndarray, bits: int) -> bytes:
-    """Uncompressed knots body of ``values [N, S]`` at ``knots [N]``."""
+    """Uncompressed knots body of ``values [N, S]`` at ``knots [N]``: the integer layouts'
+    numbers compiled (:func:`~evtele._codec_kernels.pack_blocks_kernel`, the same bytes
+    as :func:`_pack_knots_reference`, which runs where the kernel cannot say)."""
+    N, S = values.shape
+    if bits == 32:
+        return _pack_knots_reference(values, knots, bits)
+    from evtele._codec_kernels import pack_blocks_kernel
+
+    nb = -(-N // BLOCK)
+    offsets = np.empty((S, nb), dtype=np.float32)
+    steps = np.empty((S, nb), dtype=np.float32)
+    delta = np.empty((S, N), dtype=np.int64)
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    status = pack_blocks_kernel(v, bits, BLOCK, offsets, steps, delta)
+    if status < 0:
+        return _pack_knots_reference(values, knots, bits)
+    if status == 0:
+        raise _wire_error("a policy value is not finite in float32", "non_finite")
+    out = [np.uint32(N).astype("<u4").tobytes(), np.diff(knots).astype("<u2").tobytes()]
+    out.append(np.stack([offsets, steps], axis=2).astype("<f4").tobytes())
+    out.append(delta.astype("<u2" if bits == 16 else "u1").tobytes())
+    return b"".join(out)
+
+
+def _pack_knots_reference(values: np.ndarray, knots: np.ndarray, bits: int) -> bytes:
+    """:func:`_pack_knots` in numpy (the definition the compiled kernel must match)."""
     N, S = values.shape
     out = [np.uint32(N).astype("<u4").tobytes(), np.diff(knots).astype("<u2").tobytes()]
     if bits == 32:

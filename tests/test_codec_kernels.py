@@ -139,3 +139,48 @@ def test_kernels_load_from_the_cache_without_numbas_refresh() -> None:
     assert not fast["refreshed"]  # numba's compiler set-up was skipped ...
     assert slow["refreshed"]
     assert fast["arrays"] == slow["arrays"]  # ... and the episode is the same
+
+
+def _packed(fn, values, knots, bits) -> bytes | str:
+    try:
+        return fn(values, knots, bits)
+    except Exception as err:  # noqa: BLE001 - the error is part of what must agree
+        return repr(err)
+
+
+def test_compiled_packing_is_the_references_byte_for_byte() -> None:
+    """_pack_knots (compiled) writes _pack_knots_reference's bytes, or raises its error:
+    random values over many scales, constant series and blocks, zeros of both signs,
+    values beyond float32, a NaN, partial last blocks."""
+    rng = np.random.default_rng(17)
+    for trial in range(400):
+        N, S = int(rng.integers(1, 70)), int(rng.integers(1, 30))
+        values = rng.standard_normal((N, S)) * 10.0 ** rng.integers(-40, 39, size=S)
+        kind = trial % 8
+        if kind == 1:
+            values[:, rng.integers(S)] = rng.standard_normal()  # a constant series
+        elif kind == 2:
+            values[rng.random((N, S)) < 0.3] = 0.0
+        elif kind == 3:
+            values[rng.random((N, S)) < 0.3] = -0.0
+        elif kind == 4:
+            values[rng.random((N, S)) < 0.2] = 0.0
+            values[rng.random((N, S)) < 0.2] = -0.0
+        elif kind == 5:
+            values[rng.integers(N), rng.integers(S)] = 1e39  # beyond float32
+        elif kind == 6:
+            values[rng.integers(N), rng.integers(S)] = np.nan
+        elif kind == 7:
+            values = np.cumsum(values * 1e-3, axis=0)  # smooth, as the knots of a policy
+        knots = np.cumsum(rng.integers(1, 5, size=N)) - 1
+        knots[0] = 0
+        for bits in (16, 8):
+            fast = _packed(pc._pack_knots, values, knots, bits)
+            ref = _packed(pc._pack_knots_reference, values, knots, bits)
+            assert fast == ref, (trial, kind, bits)
+    for series, nu, nx in [(_ilqg_like(600), 2, 4)]:  # an iLQG-like policy at its knots
+        for tol in TOLS:
+            knots = pc.choose_knots(series, tol, nu, nx)
+            for bits in (16, 8):
+                fast = pc._pack_knots(series[knots], knots, bits)
+                assert fast == pc._pack_knots_reference(series[knots], knots, bits)
