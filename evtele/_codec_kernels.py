@@ -292,3 +292,26 @@ def pack_blocks_kernel(values, bits, block, offsets, steps, delta):  # pragma: n
                 delta[c, r] = (q - q_prev) & levels
                 q_prev = q
     return 1 if finite else 0
+
+
+@njit(cache=True)
+def knot_values_kernel(scales, delta, bits, block, values):  # pragma: no cover - compiled
+    """``values [S, N]`` of an integer layout (:func:`evtele.policy_codec.decode_body`):
+    ``offset + step * q`` with ``q`` the running sum of ``delta [S N]`` (uint16/uint8)
+    wrapped to ``bits``, per block of ``block`` knots its float32 ``scales [S nb 2]``
+    (offset, step); the numpy reference's operations on each element. False if a value
+    is not finite."""
+    S, N = values.shape
+    nb = -(-N // block)
+    mask = (1 << bits) - 1
+    finite = True
+    for c in range(S):
+        acc = 0
+        for k in range(N):
+            acc += np.int64(delta[c * N + k])
+            q = acc & mask
+            i = 2 * (c * nb + k // block)
+            v = np.float64(scales[i]) + np.float64(scales[i + 1]) * np.float64(q)
+            values[c, k] = v
+            finite = finite and math.isfinite(v)
+    return finite

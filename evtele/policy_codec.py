@@ -424,19 +424,32 @@ def decode_body(
     off = 4 + 2 * (N - 1)
     if bits == 32:
         values = np.frombuffer(body, "<f4", S * N, off).astype(np.float64).reshape(S, N)
+        if not np.isfinite(values).all():
+            raise _wire_error("a knot value is NaN or infinite", "non_finite")
     else:
+        from evtele._codec_kernels import knot_values_kernel
+
         nb = -(-N // BLOCK)
-        scales = np.frombuffer(body, "<f4", 2 * S * nb, off).astype(np.float64)
-        scales = scales.reshape(S, nb, 2)
-        off += 8 * S * nb
-        delta = np.frombuffer(body, "<u2" if bits == 16 else "u1", S * N, off).astype(np.int64)
-        q = np.cumsum(delta.reshape(S, N), axis=1) & ((1 << bits) - 1)
-        block = np.arange(N) // BLOCK
-        with np.errstate(over="ignore", invalid="ignore"):
-            values = scales[:, block, 0] + scales[:, block, 1] * q
-    if not np.isfinite(values).all():
-        raise _wire_error("a knot value is NaN or infinite", "non_finite")
+        scales = np.frombuffer(body, "<f4", 2 * S * nb, off)
+        delta = np.frombuffer(body, "<u2" if bits == 16 else "u1", S * N, off + 8 * S * nb)
+        values = np.empty((S, N))
+        if not knot_values_kernel(scales, delta, bits, BLOCK, values):
+            raise _wire_error("a knot value is NaN or infinite", "non_finite")
     return _from_knots(values, knots, M, nu, nx)
+
+
+def _knot_values_reference(body: bytes, off: int, S: int, N: int, bits: int) -> np.ndarray:
+    """``values [S, N]`` of an integer layout's body from byte ``off`` (its scales) in numpy
+    (the definition :func:`~evtele._codec_kernels.knot_values_kernel` must match)."""
+    nb = -(-N // BLOCK)
+    scales = np.frombuffer(body, "<f4", 2 * S * nb, off).astype(np.float64)
+    scales = scales.reshape(S, nb, 2)
+    off += 8 * S * nb
+    delta = np.frombuffer(body, "<u2" if bits == 16 else "u1", S * N, off).astype(np.int64)
+    q = np.cumsum(delta.reshape(S, N), axis=1) & ((1 << bits) - 1)
+    block = np.arange(N) // BLOCK
+    with np.errstate(over="ignore", invalid="ignore"):
+        return scales[:, block, 0] + scales[:, block, 1] * q
 
 
 def _inflate(body: bytes, max_raw: int) -> bytes:

@@ -184,3 +184,30 @@ def test_compiled_packing_is_the_references_byte_for_byte() -> None:
             for bits in (16, 8):
                 fast = pc._pack_knots(series[knots], knots, bits)
                 assert fast == pc._pack_knots_reference(series[knots], knots, bits)
+
+
+def test_compiled_knot_values_are_the_references_bit_for_bit() -> None:
+    """decode_body's values of the integer layouts (compiled) are _knot_values_reference's:
+    random scales and level differences, partial blocks, values that overflow."""
+    rng = np.random.default_rng(18)
+    for trial in range(300):
+        S, N, bits = int(rng.integers(1, 30)), int(rng.integers(1, 70)), (16, 8)[trial % 2]
+        nb = -(-N // pc.BLOCK)
+        scales = (rng.standard_normal(2 * S * nb) * 10.0 ** rng.integers(-30, 30)).astype("<f4")
+        if trial % 7 == 0:
+            scales[rng.integers(scales.size)] = 3e38  # offset + step * q overflows
+        delta = rng.integers(0, 1 << bits, size=S * N).astype("<u2" if bits == 16 else "u1")
+        pad = int(rng.integers(0, 4))  # the scales start at any byte offset
+        body = bytes(pad) + scales.tobytes() + delta.tobytes()
+        ref = pc._knot_values_reference(body, pad, S, N, bits)
+        got = np.empty((S, N))
+        finite = ck.knot_values_kernel(
+            np.frombuffer(body, "<f4", 2 * S * nb, pad),
+            np.frombuffer(body, delta.dtype, S * N, pad + 8 * S * nb),
+            bits,
+            pc.BLOCK,
+            got,
+        )
+        assert finite == bool(np.isfinite(ref).all())
+        if finite:
+            assert got.tobytes() == ref.tobytes(), trial
