@@ -32,12 +32,12 @@ _MARGIN = 1e-12
 
 @njit(cache=True)
 def _fits(
-    series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d
+    series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d, clear
 ):  # pragma: no cover - compiled
     """FITS, FAILS or UNSURE for the segment ``[a, b]`` (the reference's ``fits``).
 
     ``rmax [t, j]``: the largest ``|series[a .. a+t, j]|`` (filled by the caller); ``w``,
-    ``E``, ``X``, ``thr``, ``d``: scratch. Each comparison is made with the same
+    ``E``, ``X``, ``thr``, ``d``, ``clear``: scratch. Each comparison is made with the same
     operations on the same numbers whatever the order; the result does not
     depend on the order either (FAILS if any comparison of a part fails,
     UNSURE if none fails and one is too close to call), so the loops run
@@ -53,6 +53,11 @@ def _fits(
         ref = m if m > floor[j] else floor[j]
         thr[j] = tol * ref
         d[j] = series[b, j] - series[a, j]
+        # Every |s_a|, |s_t| <= m and |dw| <= |d| <= 2 m: ``near`` below is at most
+        # _MARGIN (4 m + thr) times (1 + u)^6, which the factor covers while the
+        # numbers stay normal (else no shortcut); a gap below -that fits for certain.
+        cm = _MARGIN * (4.0 * m + thr[j]) * (1.0 + 1e-9)
+        clear[j] = -cm if cm > 1e-290 else -np.inf
     # the middle row first: a failing segment mostly fails there (any failure decides)
     t = L // 2
     wt = w[t]
@@ -71,6 +76,8 @@ def _fits(
             st = series[a + t, j]
             e = abs((s0 + dw) - st)
             gap = e - thr[j]
+            if gap < clear[j]:  # below the tolerance by more than any margin: fits
+                continue
             near = _MARGIN * (abs(s0) + abs(dw) + abs(st) + thr[j])
             if gap > near:
                 return FAILS
@@ -136,6 +143,7 @@ def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: 
     X = np.empty((cap, nx))
     thr = np.empty(n_rel)
     d = np.empty(n_rel)
+    clear = np.empty(n_rel)
     knots[0] = 0
     n = 1
     a = 0
@@ -148,7 +156,9 @@ def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: 
         while good + step <= last:
             b = good + step
             filled = _running_max(series, a, filled, b - a + 1, n_rel, rmax)
-            r = _fits(series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d)
+            r = _fits(
+                series, a, b, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d, clear
+            )
             if r == UNSURE:
                 return -1
             if r == FAILS:
@@ -159,7 +169,9 @@ def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: 
         while good < hi:
             mid = (good + hi + 1) // 2
             filled = _running_max(series, a, filled, mid - a + 1, n_rel, rmax)
-            r = _fits(series, a, mid, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d)
+            r = _fits(
+                series, a, mid, tol, nF, n_rel, nu, nx, floor, u_floor, rmax, w, E, X, thr, d, clear
+            )
             if r == UNSURE:
                 return -1
             if r == FITS:
