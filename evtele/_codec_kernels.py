@@ -185,11 +185,19 @@ def choose_knots_kernel(series, tol, nu, nx, floor, u_floor, knots):  # pragma: 
 
 
 def choose_knots_fast(
-    series: np.ndarray, tol: float, nu: int, nx: int, floor: np.ndarray, u_floor: float
+    series: np.ndarray,
+    tol: float,
+    nu: int,
+    nx: int,
+    floor: np.ndarray,
+    u_floor: float,
+    *,
+    finite: bool | None = None,
 ) -> np.ndarray | None:
-    """The reference's knots, or None when the kernel could not decide (see module doc)."""
+    """The reference's knots, or None when the kernel could not decide (see module doc);
+    ``finite``: whether ``series`` is all finite, if the caller knows."""
     s = np.ascontiguousarray(series, dtype=np.float64)
-    if not np.isfinite(s).all():
+    if not (np.isfinite(s).all() if finite is None else finite):
         return None
     knots = np.empty(s.shape[0], dtype=np.int64)
     n = choose_knots_kernel(

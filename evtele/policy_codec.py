@@ -237,17 +237,30 @@ def choose_knots(series: np.ndarray, tol: float, nu: int, nx: int) -> np.ndarray
     and the nominal-state error, multiplied by the gains, moves the input by
     at most ``tol`` times the largest nominal input there.
     """
-    M = series.shape[0]
-    if M == 1:
-        return np.zeros(1, dtype=np.int64)
+    return _choose_knots_floored(series, tol, nu, nx, _knot_floors(series, nu, nx))
+
+
+def _knot_floors(series: np.ndarray, nu: int, nx: int) -> tuple[np.ndarray, float, bool]:
+    """What :func:`choose_knots` needs of ``series`` at any tolerance: the floors of the
+    magnitudes (``[nu nx + nu]``, and the nominal inputs'), and whether all is finite."""
     nF = nu * nx
     n_rel = nF + nu
     mag = np.abs(series).max(axis=0)
     floor = 1e-9 * mag[:n_rel] + 1e-300
     u_floor = 1e-6 * mag[nF:n_rel].max(initial=0.0) + 1e-12
+    return floor, float(u_floor), bool(np.isfinite(mag).all())
+
+
+def _choose_knots_floored(
+    series: np.ndarray, tol: float, nu: int, nx: int, floors: tuple[np.ndarray, float, bool]
+) -> np.ndarray:
+    if series.shape[0] == 1:
+        return np.zeros(1, dtype=np.int64)
+    floor, u_floor, finite = floors
     from evtele._codec_kernels import choose_knots_fast
 
-    fast = choose_knots_fast(series, tol, nu, nx, floor, u_floor)  # the same knots, compiled
+    # the same knots, compiled
+    fast = choose_knots_fast(series, tol, nu, nx, floor, u_floor, finite=finite)
     if fast is not None:
         return fast
     return _choose_knots_reference(series, tol, nu, nx, floor, u_floor)
@@ -298,14 +311,16 @@ class _KnotMemo:
     def __init__(self) -> None:
         self._series: np.ndarray | None = None
         self._knots: dict[float, np.ndarray] = {}
+        self._floors: tuple[np.ndarray, float, bool] = (np.zeros(0), 0.0, False)
 
     def get(self, series: np.ndarray, tol: float, nu: int, nx: int) -> np.ndarray:
         # a comparison of the numbers costs a tenth of hashing them (a NaN: a miss)
         last = self._series
         if last is None or last.shape != series.shape or not np.array_equal(last, series):
             self._series, self._knots = series.copy(), {}
+            self._floors = _knot_floors(series, nu, nx)
         if tol not in self._knots:
-            self._knots[tol] = choose_knots(series, tol, nu, nx)
+            self._knots[tol] = _choose_knots_floored(series, tol, nu, nx, self._floors)
         return self._knots[tol]
 
 

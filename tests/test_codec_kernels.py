@@ -99,7 +99,7 @@ def test_auto_episode_is_the_same_with_the_reference_knots(monkeypatch) -> None:
     task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
     task = task.with_overrides(duration_s=3.0, policy_encoding="auto")
     a = run_episode(task, seed=2)
-    monkeypatch.setattr(ck, "choose_knots_fast", lambda *args: None)
+    monkeypatch.setattr(ck, "choose_knots_fast", lambda *args, **kwargs: None)
     b = run_episode(task, seed=2)
     assert set(a.arrays) == set(b.arrays)
     for key, x in a.arrays.items():
