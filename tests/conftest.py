@@ -21,6 +21,58 @@ from evtele.robot import RobotModel, load_robot
 MUTATION_MAX_EXAMPLES = 25
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Under ``make mutation``, in a mutant's run only: collect each test file once.
+
+    mutmut names a mutant's tests one by one (``file::test[id]``, up to 270 of them
+    from 22 files) and pytest resolves each name from the file system root on its own;
+    the names are kept (``_NAMED``) and pytest is given their files instead, then
+    ``pytest_collection_modifyitems`` keeps exactly the named tests and
+    ``pytest_pycollect_makeitem`` builds no others. Which tests run is unchanged."""
+    if not os.environ.get("MUTANT_UNDER_TEST", "").startswith("evtele."):
+        return
+    args = list(config.args)
+    if not args or any("::" not in arg for arg in args):
+        return  # a whole file named: pytest's own collection
+    files = {config.invocation_params.dir / arg.partition("::")[0] for arg in args}
+    folders = {f.parent for f in files}
+    if len(folders) != 1:
+        return
+    config.stash[_NAMED] = frozenset(args)
+    config.stash[_NAMED_FILES] = frozenset(files)
+    config.stash[_NAMED_PARTS] = frozenset(
+        part.split("[", 1)[0] for arg in args for part in arg.split("::")[1:]
+    )
+    # one argument: pytest collects a file named on its own once per name, and the
+    # folder of a file given as a file path once per file (78 files each time)
+    config.args[:] = [str(folders.pop())]
+
+
+_NAMED = pytest.StashKey[frozenset[str]]()
+_NAMED_FILES = pytest.StashKey[frozenset[Path]]()
+_NAMED_PARTS = pytest.StashKey[frozenset[str]]()
+
+
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """In a mutant's run: only the files of the tests mutmut named (see pytest_configure)."""
+    files = config.stash.get(_NAMED_FILES, None)
+    if files is None or collection_path in files:
+        return None
+    return True
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pycollect_makeitem(collector: pytest.Collector, name: str, obj: object) -> object:
+    """In a mutant's run: no test items for the functions and classes mutmut did not
+    name (pytest would build every test of each file, parametrized and with its fixture
+    closure, only to drop it)."""
+    parts = collector.config.stash.get(_NAMED_PARTS, None)
+    if parts is None or name in parts:
+        return None  # pytest's own collection
+    return []
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under ``make mutation`` only (mutmut sets ``MUTANT_UNDER_TEST``): run the quickest
     tests first, so that a mutant is killed by the cheapest test that can kill it (mutmut
@@ -29,19 +81,76 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     mutant = os.environ.get("MUTANT_UNDER_TEST")
     if not mutant:
         return
-    _cheaper_property_tests(items)
     if not mutant.startswith("evtele."):  # mutmut's own runs: stats, the forced failure
+        _cheaper_property_tests(items)
+        if mutant == "fail":  # the last run before the mutants': workers inherit them
+            _durations()
         return
+    named = config.stash.get(_NAMED, None)
+    if named is not None:  # the tests mutmut named, exactly (see pytest_configure)
+        missing = named - {item.nodeid for item in items}
+        if missing:  # as pytest would have refused them
+            raise pytest.UsageError(f"not found: {sorted(missing)[:3]}")
+        kept = [item for item in items if item.nodeid in named]
+        if len(kept) < len(items):
+            config.hook.pytest_deselected(items=[i for i in items if i.nodeid not in named])
+            items[:] = kept
     module = mutant.split(".x", 1)[0]
     kept = [item for item in items if _judges(module, item.nodeid)]
     if len(kept) < len(items):
-        config.hook.pytest_deselected(items=[i for i in items if i not in kept])
+        config.hook.pytest_deselected(items=[i for i in items if not _judges(module, i.nodeid)])
         items[:] = kept
-    try:
-        durations = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
-    except (OSError, ValueError, KeyError):
-        return
+    _cheaper_property_tests(items)
+    durations = _durations()
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
+
+
+#: A test's cost for the order of a mutant's tests: mutmut's measured duration of its
+#: call (``mutmut-stats.json``, 1.3 MB) plus the longest set-up of a test of its file in
+#: mutmut's clean run (``SETUP_DURATIONS``). mutmut measures calls only, so a test of a
+#: file whose module fixture runs a CAN episode (1 s) looked as cheap as a direct call
+#: and ran first for every mutant of the CAN log reader. Read once, by the forced-failure
+#: run, before mutmut forks a process for each mutant.
+_COST: dict[str, float] = {}
+SETUP_DURATIONS = "mutmut-setup-durations.json"
+_SETUP_MEASURED: dict[str, float] = {}
+
+
+def _durations() -> dict[str, float]:
+    if not _COST:
+        try:
+            calls = json.loads(Path("mutmut-stats.json").read_text())["duration_by_test"]
+        except (OSError, ValueError, KeyError):
+            return _COST
+        try:
+            setups = json.loads(Path(SETUP_DURATIONS).read_text())
+        except (OSError, ValueError):
+            setups = {}
+        by_file: dict[str, float] = {}
+        for nodeid, t in setups.items():
+            path = nodeid.partition("::")[0]
+            by_file[path] = max(by_file.get(path, 0.0), t)
+        for nodeid, t in calls.items():
+            _COST[nodeid] = t + by_file.get(nodeid.partition("::")[0], 0.0)
+    return _COST
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """In mutmut's clean run (``MUTANT_UNDER_TEST`` empty): each test's set-up time."""
+    if report.when == "setup" and os.environ.get("MUTANT_UNDER_TEST") == "":
+        _SETUP_MEASURED[report.nodeid] = report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    if _SETUP_MEASURED and os.environ.get("MUTANT_UNDER_TEST") == "":
+        path = Path(SETUP_DURATIONS)
+        try:
+            known = json.loads(path.read_text())
+        except (OSError, ValueError):
+            known = {}
+        known.update(_SETUP_MEASURED)
+        path.write_text(json.dumps(known, indent=0, sort_keys=True))
+        _SETUP_MEASURED.clear()
 
 
 #: Under ``make mutation``, which selected tests judge the mutants of which module
