@@ -34,3 +34,13 @@ def test_each_kind_is_counted_as_messages_and_payload_on_its_own(float_format):
     assert t.wire_size(est) != t.wire_size(pol) != t.wire_size(rec)
     assert s["bus_time_source"] == t.bus_time_source
     assert isinstance(s["bus_time_source"], str) and s["bus_time_source"]
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_the_summary_names_the_bus_it_modelled(fd):
+    t = create_transport("memory", fd=fd)
+    timing = t.link_model.timing
+    s = t.stats(2.0)
+    assert (s["transport"], s["fd"], s["episode_duration_s"]) == ("memory", fd, 2.0)
+    assert s["bitrate"] == timing.bitrate > 0 and s["acks"] is t.acks
+    assert s["data_bitrate"] == (timing.data_bitrate if fd else None)
