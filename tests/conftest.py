@@ -88,12 +88,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return
     named = config.stash.get(_NAMED, None)
     if named is not None:  # the tests mutmut named, exactly (see pytest_configure)
-        missing = named - {item.nodeid for item in items}
+        # as pytest matches them: a name without parameters means all of its cases
+        kept = [i for i in items if i.nodeid in named or i.nodeid.split("[")[0] in named]
+        missing = named - {i.nodeid for i in kept} - {i.nodeid.split("[")[0] for i in kept}
         if missing:  # as pytest would have refused them
             raise pytest.UsageError(f"not found: {sorted(missing)[:3]}")
-        kept = [item for item in items if item.nodeid in named]
         if len(kept) < len(items):
-            config.hook.pytest_deselected(items=[i for i in items if i.nodeid not in named])
+            keep = set(kept)
+            config.hook.pytest_deselected(items=[i for i in items if i not in keep])
             items[:] = kept
     module = mutant.split(".x", 1)[0]
     kept = [item for item in items if _judges(module, item.nodeid)]
