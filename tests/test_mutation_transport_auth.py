@@ -16,7 +16,7 @@ from evtele.security.keys import write_key_file
 from evtele.security.secoc import TRAILER_BYTES
 from evtele.security.session import LinkSecurity
 from evtele.transport import create_transport
-from evtele.wire import EstimateMsg, MsgType, PolicyMsg
+from evtele.wire import AckMsg, EstimateMsg, MsgType, PolicyMsg
 
 
 @pytest.fixture
@@ -63,3 +63,13 @@ def test_what_is_not_genuine_is_refused_and_counted_under_its_reason(secured, da
     assert sum(counts.values()) == 1, counts
     if reason is not None:
         assert counts == {reason: 1}
+
+
+def test_an_ack_for_the_other_direction_or_for_nothing_is_refused_for_that():
+    t = create_transport("memory")
+    codec = t.codec
+    t.inject("robot", codec.encode(AckMsg(MsgType.POLICY, 1)), ack=True)  # robots send estimates
+    assert t.rejections.by_reason() == {"wrong_type": 1}
+    t.inject("robot", codec.encode(AckMsg(MsgType.ESTIMATE, 9)), ack=True)  # none was sent
+    assert t.rejections.by_reason() == {"wrong_type": 1, "unexpected_ack": 1}
+    t.close()
