@@ -79,7 +79,9 @@ _BAD = [
 ]
 
 
-@pytest.mark.parametrize(("name", "make"), _BAD, ids=[f"{i}-{n}" for i, (n, _) in enumerate(_BAD)])
+@pytest.mark.parametrize(
+    ("name", "make"), _BAD, ids=[f"{i}-{n.replace(' ', '_')}" for i, (n, _) in enumerate(_BAD)]
+)
 def test_a_bad_field_is_refused_by_its_name(name, make):
     """The error names the field (as a word, case kept), so that a user can find it."""
     with pytest.raises(EvteleError) as err:
