@@ -13,6 +13,14 @@ for the call's types, is stale, or fails to load, and numba's compiler
 refreshes itself before any compilation. The runtime
 (NRT) that kernels which allocate arrays call into is initialised first.
 
+A cache entry holds a kernel's machine code and, for linking it into a kernel
+that calls it and is compiled later, its LLVM bitcode. numba parses that bitcode
+at every load (0.04 CPU s for the paper episode's kernels, 0.56 MB) to learn the
+names of the symbols it defines. Here those names come from the machine code's
+ELF symbol table (the same set: a test compares them), and the bitcode is parsed
+only if a compilation links the kernel in (see :class:`_LazyLinkingLibrary`);
+other object formats are parsed as numba does.
+
 ``EVTELE_NUMBA_FAST_LOAD=0`` in the environment turns this off (numba's own
 loading throughout); the loaded machine code is the same either way.
 """
@@ -20,13 +28,15 @@ loading throughout); the loaded machine code is the same either way.
 from __future__ import annotations
 
 import os
+import struct
 import types
 from collections.abc import Callable
 from typing import Any
 
 import numba
+from numba.core.codegen import JITCodeLibrary
 
-__all__ = ["njit", "fast_load_enabled"]
+__all__ = ["njit", "fast_load_enabled", "elf_defined_symbols"]
 
 
 def fast_load_enabled() -> bool:
@@ -34,14 +44,96 @@ def fast_load_enabled() -> bool:
     return os.environ.get("EVTELE_NUMBA_FAST_LOAD", "1") != "0"
 
 
+#: ELF64 little-endian: ``e_shoff``, then ``e_shentsize`` and ``e_shnum``; a section
+#: header; a symbol. ``SHT_SYMTAB``; symbol types NOTYPE, OBJECT, FUNC; ``SHN_UNDEF``.
+_ELF_SHOFF = struct.Struct("<Q")
+_ELF_SHNUM = struct.Struct("<HH")
+_ELF_SECTION = struct.Struct("<IIQQQQIIQQ")
+_ELF_SYMBOL = struct.Struct("<IBBHQQ")
+_SHT_SYMTAB = 2
+_SYMBOL_TYPES = (0, 1, 2)
+_SHN_UNDEF = 0
+
+
+def elf_defined_symbols(obj: bytes) -> set[str] | None:
+    """Names of the functions and variables that the ELF64 object ``obj`` defines
+    (numba's machine code on Linux x86-64 and aarch64), or None for any other format.
+
+    These are the names numba registers for a loaded library: the functions and
+    global variables that its LLVM module defines (not merely declares).
+    """
+    if obj[:4] != b"\x7fELF" or obj[4] != 2 or obj[5] != 1:  # ELFCLASS64, little-endian
+        return None
+    try:
+        (shoff,) = _ELF_SHOFF.unpack_from(obj, 0x28)
+        shentsize, shnum = _ELF_SHNUM.unpack_from(obj, 0x3A)
+        sections = [_ELF_SECTION.unpack_from(obj, shoff + i * shentsize) for i in range(shnum)]
+        names: set[str] = set()
+        for _, sh_type, _, _, offset, size, link, _, _, entsize in sections:
+            if sh_type != _SHT_SYMTAB:
+                continue
+            if entsize != _ELF_SYMBOL.size:
+                return None
+            strtab = sections[link][4]
+            table = obj[offset : offset + size]
+            for st_name, st_info, _, st_shndx, _, _ in _ELF_SYMBOL.iter_unpack(table):
+                if st_shndx == _SHN_UNDEF or st_name == 0 or st_info & 0xF not in _SYMBOL_TYPES:
+                    continue
+                start = strtab + st_name
+                names.add(obj[start : obj.index(b"\0", start)].decode())
+        return names
+    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
+        return None
+
+
+class _LazyLinkingLibrary(JITCodeLibrary):
+    """A library loaded from a cache entry's machine code whose bitcode is parsed
+    only when a compilation links it into another library (numba parses it at load)."""
+
+    _shared_bitcode: bytes | None = None
+
+    def _get_module_for_linking(self) -> Any:
+        if self._shared_module is None and self._shared_bitcode is not None:
+            import llvmlite.binding as ll
+
+            self._shared_module = ll.parse_bitcode(self._shared_bitcode)
+            self._shared_bitcode = None
+        return super()._get_module_for_linking()
+
+
+def _unserialize_lazily(codegen: Any, serialized: tuple) -> Any:
+    """numba's ``CPUCodeLibrary._unserialize`` for machine code, minus parsing the bitcode."""
+    name, kind, data = serialized
+    names = None
+    if kind == "object" and codegen._library_class is JITCodeLibrary:
+        names = elf_defined_symbols(data[0])
+    if names is None:
+        return codegen._library_class._unserialize(codegen, serialized)
+    object_code, shared_bitcode = data
+    lib = _LazyLinkingLibrary(codegen, name)
+    lib.enable_object_caching()
+    lib._set_compiled_object(object_code)
+    lib._shared_bitcode = shared_bitcode
+    lib._finalize_final_module()
+    codegen._engine._defined_symbols |= names  # what numba reads from the parsed bitcode
+    return lib
+
+
 def _load_without_refresh(self: Any, sig: Any, target_context: Any) -> Any:
     from numba.core.runtime import rtsys
 
     rtsys.initialize(target_context)
+    codegen = target_context.codegen()
+    outermost = "unserialize_library" not in vars(codegen)
+    if outermost:
+        codegen.unserialize_library = types.MethodType(_unserialize_lazily, codegen)
     try:
         data = self._load_overload(sig, target_context)
     except Exception:  # noqa: BLE001 - numba's own path below reports what is wrong
         data = None
+    finally:
+        if outermost:
+            del codegen.unserialize_library  # numba's own again
     if data is None:  # no entry for these types, or stale: numba's path (refresh, load)
         from numba.core import entrypoints
 

@@ -1,0 +1,127 @@
+"""How evtele's kernels load from numba's cache (evtele/_jit.py), beyond numba's
+own path: a loaded kernel's LLVM bitcode is parsed only when a compilation links
+it in, and the symbols the machine code defines are the ones numba registers.
+
+Timing is measured by ``tools/bench_episode.py``; these tests pin what could
+change silently: that a cache load parses no bitcode, that the names taken from
+the ELF symbol table are numba's, and that linking still works.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from evtele._jit import elf_defined_symbols
+
+
+def _run(code: str, *args: str, **env: str) -> list:
+    r = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", **env},
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+#: Counts numba's bitcode parses (``llvmlite.binding.parse_bitcode``, which numba
+#: calls through the module) while one of evtele's kernels loads from its cache,
+#: then while a new kernel that calls it is compiled.
+_LINK_CHILD = """
+import json, sys
+import llvmlite.binding as ll
+import numpy as np
+parsed = []
+_parse = ll.parse_bitcode
+def counting(data):
+    parsed.append(len(data))
+    return _parse(data)
+ll.parse_bitcode = counting
+import evtele._linalg as L
+out = np.empty((2, 2))
+L.symmetrize(np.array([[1.0, 2.0], [4.0, 3.0]]), out)
+loaded = len(parsed)
+sys.path.insert(0, sys.argv[1])
+import caller_kernel
+value = caller_kernel.doubled_sum(np.array([[1.0, 2.0], [4.0, 3.0]]))
+print(json.dumps([out.tolist(), loaded, len(parsed), value]))
+"""
+
+_CALLER = """
+import numba
+import numpy as np
+from evtele._linalg import symmetrize
+
+
+@numba.njit  # no cache: compiled in every process, linking symmetrize in
+def doubled_sum(a):
+    out = np.empty_like(a)
+    symmetrize(a, out)
+    return 2.0 * out.sum()
+"""
+
+
+def test_a_cached_kernel_loads_without_parsing_its_bitcode_and_links_on_demand(tmp_path):
+    (tmp_path / "caller_kernel.py").write_text(_CALLER)
+    _run(_LINK_CHILD, str(tmp_path))  # warm-up: symmetrize in the cache (a fresh clone compiles)
+    sym = [[1.0, 3.0], [3.0, 3.0]]
+    out, loaded, total, value = _run(_LINK_CHILD, str(tmp_path))
+    assert out == sym and value == 20.0
+    assert loaded == 0  # the cache load parsed no bitcode ...
+    assert total >= 1  # ... the caller's compilation parsed symmetrize's to link it in
+    out, loaded, total, value = _run(_LINK_CHILD, str(tmp_path), EVTELE_NUMBA_FAST_LOAD="0")
+    assert out == sym and value == 20.0 and loaded >= 1  # numba's own load parses it
+
+
+#: Every library that a short paper episode loads lazily: the names registered
+#: from its machine code, and the names numba registers from its parsed bitcode
+#: (the functions and global variables that the module defines).
+_SYMBOLS_CHILD = """
+import json
+import llvmlite.binding as ll
+from evtele import _jit
+seen = []
+_lazily = _jit._unserialize_lazily
+def recording(codegen, serialized):
+    name, kind, data = serialized
+    if kind == "object":
+        seen.append((name, data[0], data[1]))
+    return _lazily(codegen, serialized)
+_jit._unserialize_lazily = recording
+from evtele.robot import SHIPPED_ROBOTS_DIR
+from evtele.sim.episode import run_episode
+from evtele.sim.task import load_task
+task = load_task(SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml")
+run_episode(task.with_overrides(duration_s=0.3), seed=1)
+rows = []
+for name, obj, bitcode in seen:
+    mod = ll.parse_bitcode(bitcode)
+    numbas = {g.name for group in (mod.functions, mod.global_variables) for g in group
+              if not g.is_declaration}
+    rows.append([name, sorted(_jit.elf_defined_symbols(obj)), sorted(numbas)])
+print(json.dumps(rows))
+"""
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="numba's machine code is ELF on Linux only"
+)
+def test_the_symbols_read_from_the_machine_code_are_the_ones_numba_registers():
+    _run(_SYMBOLS_CHILD)  # warm-up
+    rows = _run(_SYMBOLS_CHILD)
+    assert len(rows) >= 5  # the episode's kernels, loaded from the cache
+    for name, from_elf, from_bitcode in rows:
+        assert from_elf == from_bitcode and from_elf, name
+
+
+def test_other_object_formats_are_left_to_numba():
+    assert elf_defined_symbols(b"\xcf\xfa\xed\xfe" + bytes(60)) is None  # Mach-O
+    assert elf_defined_symbols(b"\x7fELF\x01\x01" + bytes(58)) is None  # 32-bit
+    assert elf_defined_symbols(b"\x7fELF\x02\x01\x01") is None  # truncated
