@@ -23,18 +23,58 @@ other object formats are parsed as numba does.
 
 ``EVTELE_NUMBA_FAST_LOAD=0`` in the environment turns this off (numba's own
 loading throughout); the loaded machine code is the same either way.
+
+numba's configuration imports PyYAML, where it is installed, to read a
+``.numba_config.yaml`` in the working directory should there be one; importing
+PyYAML (which compiles its regular expressions) took 0.01 s of every start.
+Where there is no such file, numba is imported here with a stand-in for PyYAML
+that imports it when numba first uses it (:func:`_import_numba`); anything
+imported afterwards gets PyYAML itself.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import os
 import struct
+import sys
 import types
 from collections.abc import Callable
 from typing import Any
 
-import numba
-from numba.core.codegen import JITCodeLibrary
+
+def _import_numba() -> None:
+    """``import numba``, with PyYAML imported only if numba's configuration reads it."""
+    yaml_stand_in = (
+        "yaml" not in sys.modules
+        and not os.path.isfile(".numba_config.yaml")  # numba's file name, read at import
+        and importlib.util.find_spec("yaml") is not None
+    )
+    if not yaml_stand_in:
+        import numba  # noqa: F401
+
+        return
+    stand_in = types.ModuleType("yaml", "PyYAML, imported on first use (evtele._jit)")
+
+    def first_use(name: str) -> Any:
+        if sys.modules.get("yaml") is stand_in:
+            del sys.modules["yaml"]
+        return getattr(importlib.import_module("yaml"), name)
+
+    stand_in.__getattr__ = first_use  # type: ignore[method-assign]
+    sys.modules["yaml"] = stand_in
+    try:
+        import numba  # noqa: F401
+    finally:
+        if sys.modules.get("yaml") is stand_in:
+            del sys.modules["yaml"]
+
+
+_import_numba()
+
+import numba  # noqa: E402
+from numba.core.codegen import JITCodeLibrary  # noqa: E402
 
 __all__ = ["njit", "fast_load_enabled", "elf_defined_symbols"]
 
@@ -94,7 +134,7 @@ class _LazyLinkingLibrary(JITCodeLibrary):
 
     def _get_module_for_linking(self) -> Any:
         if self._shared_module is None and self._shared_bitcode is not None:
-            import llvmlite.binding as ll
+            import llvmlite.binding as ll  # type: ignore[import-untyped]
 
             self._shared_module = ll.parse_bitcode(self._shared_bitcode)
             self._shared_bitcode = None

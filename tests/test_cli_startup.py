@@ -45,6 +45,7 @@ NOT_IMPORTED_BY_A_PLAIN_RUN = (
     "meshcat",
     "matplotlib",
     "tqdm",
+    "yaml",  # numba's configuration imports it for a .numba_config.yaml (evtele._jit)
 )
 
 

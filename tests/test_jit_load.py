@@ -125,3 +125,38 @@ def test_other_object_formats_are_left_to_numba():
     assert elf_defined_symbols(b"\xcf\xfa\xed\xfe" + bytes(60)) is None  # Mach-O
     assert elf_defined_symbols(b"\x7fELF\x01\x01" + bytes(58)) is None  # 32-bit
     assert elf_defined_symbols(b"\x7fELF\x02\x01\x01") is None  # truncated
+
+
+_YAML_CHILD = """
+import json, os, sys
+import evtele._jit  # imports numba
+from numba.core import config
+before = [config.DISABLE_PERFORMANCE_WARNINGS, "yaml" in sys.modules]
+with open(".numba_config.yaml", "w") as f:  # numba reads it when its configuration reloads
+    f.write("disable_performance_warnings: 1\\n")
+config.reload_config()
+import yaml
+print(json.dumps(before + [config.DISABLE_PERFORMANCE_WARNINGS, yaml.safe_load("a: 2")]))
+"""
+
+
+def test_numba_still_reads_its_yaml_configuration(tmp_path):
+    """numba is imported without PyYAML where there is no .numba_config.yaml, yet
+    reads one that appears later (PyYAML imported then), and one that is there at
+    start; PyYAML itself works for anyone who imports it."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+
+    def child() -> list:
+        r = subprocess.run(
+            [sys.executable, "-c", _YAML_CHILD],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+            env=env,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    assert child() == [0, False, 1, {"a": 2}]
+    assert child() == [1, True, 1, {"a": 2}]  # the file from the first child, read at import
