@@ -159,10 +159,111 @@ def _unserialize_lazily(codegen: Any, serialized: tuple) -> Any:
     return lib
 
 
-def _load_without_refresh(self: Any, sig: Any, target_context: Any) -> Any:
+#: The runtime's machine code beside the kernels' cache entries; the name ends in
+#: a digest of everything the code depends on (see :func:`_runtime_key`).
+RUNTIME_CACHE_PREFIX = "evtele-numba-runtime-"
+
+
+def _runtime_key(codegen: Any, ir_text: str) -> str:
+    """The NRT module's IR, the LLVM target (triple, CPU, features), numba's and
+    llvmlite's versions and every ``NUMBA_*`` setting: what its machine code is
+    made from."""
+    import hashlib
+
+    import llvmlite
+
+    parts = [numba.__version__, llvmlite.__version__, repr(codegen.magic_tuple()), ir_text]
+    parts += sorted(f"{k}={v}" for k, v in os.environ.items() if k.startswith("NUMBA_"))
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
+
+
+def _read_runtime(path: str) -> tuple | None:
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            state = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError):
+        return None
+    ok = (
+        isinstance(state, tuple)
+        and len(state) == 3
+        and state[1] == "object"
+        and isinstance(state[2], tuple)
+        and len(state[2]) == 2
+        and all(isinstance(b, bytes) for b in state[2])
+        and elf_defined_symbols(state[2][0]) is not None
+    )
+    return state if ok else None
+
+
+def _write_runtime(path: str, state: tuple) -> None:
+    import pickle
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", dir=os.path.dirname(path))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # as numba's own cache files (mkstemp makes 0600)
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+    except OSError:  # a read-only cache folder: compiled again next time
+        pass
+
+
+def _initialize_runtime(target_context: Any, cache_dir: str | None) -> None:
+    """``rtsys.initialize(target_context)``, with the runtime's machine code cached.
+
+    numba compiles its runtime's LLVM module (NRT: reference counting, the
+    allocator's helpers) in every process, 0.02 s of a fresh ``evtele run``. The
+    same steps here (the C helpers' symbols, then the module), except that the
+    module's machine code is saved beside the kernels' cache entries and loaded
+    from there as a kernel's is; numba's own ``initialize`` runs whenever that is
+    not possible (no cache folder, other object format, numba's internals not as
+    expected).
+    """
     from numba.core.runtime import rtsys
 
-    rtsys.initialize(target_context)
+    if getattr(rtsys, "_init", True):  # initialised, or not numba's runtime as known here
+        return rtsys.initialize(target_context)
+    try:
+        from numba.core import config
+        from numba.core.compiler_lock import global_compiler_lock
+        from numba.core.runtime import _nrt_python as _nrt  # type: ignore[attr-defined]
+        from numba.core.runtime import nrtdynmod
+    except ImportError:
+        return rtsys.initialize(target_context)
+    codegen = target_context.codegen()
+    if cache_dir is None or codegen._library_class is not JITCodeLibrary:
+        return rtsys.initialize(target_context)
+    with global_compiler_lock:
+        if rtsys._init:
+            return None
+        import llvmlite.binding as ll  # type: ignore[import-untyped]
+
+        if getattr(config, "NRT_STATS", 0):
+            _nrt.memsys_enable_stats()
+        for py_name, address in _nrt.c_helpers.items():  # as numba's initialize does
+            ll.add_symbol(py_name if py_name.startswith("_") else "NRT_" + py_name, address)
+        ir_mod, library = nrtdynmod.create_nrt_module(target_context)
+        path = os.path.join(cache_dir, RUNTIME_CACHE_PREFIX + _runtime_key(codegen, str(ir_mod)))
+        state = _read_runtime(path)
+        if state is not None and state[0] == library.name:
+            library = _unserialize_lazily(codegen, state)
+        else:  # numba's compile_nrt_functions, keeping the machine code
+            library.enable_object_caching()
+            library.add_ir_module(ir_mod)
+            library.finalize()
+            _write_runtime(path, library.serialize_using_object_code())
+        rtsys._library = library
+        rtsys._init = True
+    return None
+
+
+def _load_without_refresh(self: Any, sig: Any, target_context: Any) -> Any:
+    _initialize_runtime(target_context, getattr(self, "_cache_path", None))
     codegen = target_context.codegen()
     outermost = "unserialize_library" not in vars(codegen)
     if outermost:

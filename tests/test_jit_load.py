@@ -160,3 +160,60 @@ def test_numba_still_reads_its_yaml_configuration(tmp_path):
 
     assert child() == [0, False, 1, {"a": 2}]
     assert child() == [1, True, 1, {"a": 2}]  # the file from the first child, read at import
+
+
+#: The runtime (NRT) under a name of the test's own, then a kernel that allocates
+#: (``doubled_sum``, compiled here, linked with the runtime) and a cached one.
+_RUNTIME_CHILD = """
+import json, sys
+import numpy as np
+from evtele import _jit
+_jit.RUNTIME_CACHE_PREFIX = sys.argv[2]
+import evtele._linalg as L
+from numba.core.runtime import rtsys
+out = np.empty((2, 2))
+L.symmetrize(np.array([[1.0, 2.0], [4.0, 3.0]]), out)
+kind = type(rtsys.library).__name__
+sys.path.insert(0, sys.argv[1])
+import caller_kernel
+value = caller_kernel.doubled_sum(np.array([[1.0, 2.0], [4.0, 3.0]]))
+print(json.dumps([kind, out.tolist(), value]))
+"""
+
+
+def test_the_runtime_loads_from_its_cache_file_and_a_bad_file_is_compiled_again(tmp_path):
+    import uuid
+
+    from evtele import _linalg
+
+    (tmp_path / "caller_kernel.py").write_text(_CALLER)
+    prefix = f"test-runtime-{uuid.uuid4().hex}-"
+    folder = _linalg.symmetrize._cache._cache_path  # beside the kernels' cache entries
+
+    def files() -> list:
+        return sorted(p for p in os.listdir(folder) if p.startswith(prefix))
+
+    try:
+        sym = [[1.0, 3.0], [3.0, 3.0]]
+        assert _run(_RUNTIME_CHILD, str(tmp_path), prefix) == ["JITCodeLibrary", sym, 20.0]
+        (name,) = files()  # compiled by numba, its machine code saved
+        assert _run(_RUNTIME_CHILD, str(tmp_path), prefix) == ["_LazyLinkingLibrary", sym, 20.0]
+        path = os.path.join(folder, name)
+        with open(path, "wb") as f:
+            f.write(b"not a pickle")
+        assert _run(_RUNTIME_CHILD, str(tmp_path), prefix) == ["JITCodeLibrary", sym, 20.0]
+        assert _run(_RUNTIME_CHILD, str(tmp_path), prefix) == ["_LazyLinkingLibrary", sym, 20.0]
+        assert files() == [name]
+        key = name[len(prefix) :]
+        other = _run(
+            "import json, evtele._linalg as L, numpy as np; from evtele import _jit;"
+            "from numba.core.registry import cpu_target as t;"
+            "from numba.core.runtime import nrtdynmod as n;"
+            "m, _ = n.create_nrt_module(t.target_context);"
+            "print(json.dumps(_jit._runtime_key(t.target_context.codegen(), str(m))))",
+            NUMBA_OPT="2",
+        )
+        assert other != key  # another numba setting, another file
+    finally:
+        for p in files():
+            os.unlink(os.path.join(folder, p))
