@@ -35,10 +35,12 @@ imported afterwards gets PyYAML itself.
 from __future__ import annotations
 
 import importlib
+import importlib.abc
 import importlib.util
 import os
 import struct
 import sys
+import threading
 import types
 from collections.abc import Callable
 from typing import Any
@@ -82,6 +84,94 @@ __all__ = ["njit", "fast_load_enabled", "elf_defined_symbols"]
 def fast_load_enabled() -> bool:
     """Whether kernels decorated from now on load from the cache without a refresh."""
     return os.environ.get("EVTELE_NUMBA_FAST_LOAD", "1") != "0"
+
+
+#: scipy's BLAS and LAPACK for Cython, whose function pointers numba's compiled
+#: linear algebra (a matrix product, a solve) looks up when it first runs.
+SCIPY_CYTHON_LINALG = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+_cython_linalg_lock = threading.Lock()
+
+
+def _load_cython_linalg(name: str, folder: str) -> types.ModuleType:
+    """The extension module ``name`` from ``folder``, without its package's body."""
+    import importlib.machinery as machinery
+
+    with _cython_linalg_lock:
+        module = sys.modules.get(name)
+        if module is not None and not getattr(module, "_evtele_stand_in", False):
+            return module
+        loaders = (machinery.ExtensionFileLoader, machinery.EXTENSION_SUFFIXES)
+        spec = machinery.FileFinder(folder, loaders).find_spec(name)
+        if spec is None or spec.loader is None:  # not where scipy keeps it: import it as usual
+            sys.modules.pop(name, None)
+            return importlib.import_module(name)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        package = sys.modules.get("scipy.linalg")
+        if package is not None:
+            setattr(package, name.rsplit(".", 1)[1], module)
+        return module
+
+
+class _AttachCythonLinalg(importlib.abc.MetaPathFinder):
+    """When ``scipy.linalg`` is imported after the stand-ins, its attributes
+    ``cython_blas`` and ``cython_lapack`` are the modules in ``sys.modules``, set
+    before its body runs (where, imported as usual, its extension modules' imports
+    of them set them, and its ``__all__`` lists them)."""
+
+    def find_spec(self, fullname: str, path: Any, target: Any = None) -> Any:
+        if fullname != "scipy.linalg":
+            return None
+        sys.meta_path.remove(self)
+        import importlib.machinery as machinery
+
+        spec = machinery.PathFinder.find_spec(fullname, path)
+        if spec is None or spec.loader is None:
+            return spec
+        exec_body = spec.loader.exec_module
+
+        def attach_then_exec(module: types.ModuleType) -> None:
+            for name in SCIPY_CYTHON_LINALG:  # before the body, which lists them in __all__
+                if name in sys.modules:
+                    setattr(module, name.rsplit(".", 1)[1], sys.modules[name])
+            exec_body(module)
+
+        spec.loader.exec_module = attach_then_exec  # type: ignore[method-assign]
+        return spec
+
+
+def _defer_scipy_linalg() -> None:
+    """Stand-ins for :data:`SCIPY_CYTHON_LINALG` that load the extension modules
+    alone when numba's compiled code first asks them for a function.
+
+    numba's compiled code imports ``scipy.linalg.cython_blas`` (or
+    ``cython_lapack``) when it first calls BLAS; importing that runs the body of
+    ``scipy.linalg`` first, which imports all of scipy's linear algebra, its
+    array API layer, ``numpy.f2py``, ``numpy.testing`` and ``unittest``: 0.1-0.17 s
+    of a fresh ``evtele run``, for two extension modules that import nothing and
+    load in 5 ms. The same modules, the same function pointers; ``import
+    scipy.linalg`` later works as ever and gets them.
+    """
+    if "scipy.linalg" in sys.modules or "scipy" not in sys.modules:
+        return
+    folder = os.path.join(list(sys.modules["scipy"].__path__)[0], "linalg")
+    for name in SCIPY_CYTHON_LINALG:
+        if name in sys.modules:
+            continue
+        stand_in = types.ModuleType(name, "loaded on first use (evtele._jit)")
+
+        def first_use(attr: str, name: str = name) -> Any:
+            return getattr(_load_cython_linalg(name, folder), attr)
+
+        stand_in.__getattr__ = first_use  # type: ignore[method-assign]
+        stand_in._evtele_stand_in = True  # type: ignore[attr-defined]
+        sys.modules[name] = stand_in
+    sys.meta_path.insert(0, _AttachCythonLinalg())
+
+
+if fast_load_enabled():
+    _defer_scipy_linalg()  # numba has imported scipy (its version check)
 
 
 #: ELF64 little-endian: ``e_shoff``, then ``e_shentsize`` and ``e_shnum``; a section

@@ -46,6 +46,11 @@ NOT_IMPORTED_BY_A_PLAIN_RUN = (
     "matplotlib",
     "tqdm",
     "yaml",  # numba's configuration imports it for a .numba_config.yaml (evtele._jit)
+    # numba's compiled BLAS calls and evtele.native import scipy's cython_blas: alone
+    # (evtele._jit), not after the package's body with its whole linear algebra
+    "scipy.linalg",
+    "numpy.f2py",
+    "unittest",
 )
 
 

@@ -217,3 +217,33 @@ def test_the_runtime_loads_from_its_cache_file_and_a_bad_file_is_compiled_again(
     finally:
         for p in files():
             os.unlink(os.path.join(folder, p))
+
+
+_SCIPY_CHILD = """
+import json, sys
+from evtele.cli import main
+assert main(["run", "--duration", "0.2", "--quiet"]) == 0
+from evtele import native
+names = ["scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"]
+before = ["scipy.linalg" in sys.modules] + [
+    getattr(sys.modules.get(n), "_evtele_stand_in", False) for n in names]
+dgemm = native.dgemm_capsule()
+import scipy.linalg
+import scipy.linalg.cython_lapack as lapack
+print(json.dumps(before + [
+    dgemm is not None and dgemm is scipy.linalg.cython_blas.__pyx_capi__["dgemm"],
+    scipy.linalg.cython_blas is sys.modules[names[0]],
+    "dgesv" in lapack.__pyx_capi__,
+    sorted(scipy.linalg.__all__),
+    scipy.linalg.solve([[2.0, 0.0], [0.0, 4.0]], [2.0, 2.0]).tolist(),
+]))
+"""
+
+
+def test_scipys_cython_blas_loads_alone_and_scipy_linalg_still_imports_whole():
+    fast = _run(_SCIPY_CHILD)
+    assert fast[:3] == [False, False, True]  # BLAS loaded alone, LAPACK not needed yet
+    assert fast[3:6] == [True, True, True]
+    assert fast[7] == [1.0, 0.5]
+    plain = _run(_SCIPY_CHILD, EVTELE_NUMBA_FAST_LOAD="0")  # numba's own: no stand-ins
+    assert plain[:3] == [True, False, False] and plain[3:] == fast[3:]  # the same __all__

@@ -115,8 +115,8 @@ def dgemm_capsule() -> Any:
     or ``None``."""
     if "dgemm" not in _state:
         try:
-            from scipy.linalg import cython_blas
-
+            # the module alone if it is loaded (evtele._jit), not scipy.linalg's body
+            cython_blas = importlib.import_module("scipy.linalg.cython_blas")
             _state["dgemm"] = cython_blas.__pyx_capi__["dgemm"]
         except Exception:  # noqa: BLE001 - no capsule: the numba kernel
             _state["dgemm"] = None
