@@ -170,8 +170,54 @@ def _defer_scipy_linalg() -> None:
     sys.meta_path.insert(0, _AttachCythonLinalg())
 
 
+class _NoMaskedArray:
+    """No array is an instance of it: what ``numpy.ma.MaskedArray`` is to every array
+    while ``numpy.ma`` has not been imported (its module defines the class)."""
+
+
+class _NumpyBeforeMa:
+    """``numpy`` as numba's ``typeof`` of an array reads it, with ``ma.MaskedArray``
+    answered by :class:`_NoMaskedArray` instead of importing ``numpy.ma``."""
+
+    ma = types.SimpleNamespace(MaskedArray=_NoMaskedArray)
+
+    def __getattr__(self, name: str) -> Any:
+        import numpy
+
+        return getattr(numpy, name)
+
+
+def _typeof_arrays_without_numpy_ma() -> None:
+    """numba's ``typeof`` of an array asks whether it is a ``numpy.ma.MaskedArray``,
+    which imports ``numpy.ma`` (0.01 s of a fresh ``evtele run``, at the first
+    kernel call) though no masked array can exist before it is imported. The
+    same function (numba's code object) runs with :class:`_NumpyBeforeMa` as its
+    ``np`` until ``numpy.ma`` is imported, numba's own from then on."""
+    from numba.core.typing import typeof as typeof_module
+
+    numpy = sys.modules["numpy"]
+    numbas = typeof_module.typeof_impl.dispatch(numpy.ndarray)
+    if getattr(numbas, "__globals__", {}).get("np") is not numpy:
+        return  # not numba's function as known here
+    before_ma = types.FunctionType(
+        numbas.__code__,
+        {**numbas.__globals__, "np": _NumpyBeforeMa()},
+        numbas.__name__,
+        numbas.__defaults__,
+        numbas.__closure__,
+    )
+
+    def typeof_ndarray(val: Any, c: Any) -> Any:
+        if "numpy.ma" in sys.modules:
+            return numbas(val, c)
+        return before_ma(val, c)
+
+    typeof_module.typeof_impl.register(numpy.ndarray, typeof_ndarray)
+
+
 if fast_load_enabled():
     _defer_scipy_linalg()  # numba has imported scipy (its version check)
+    _typeof_arrays_without_numpy_ma()
 
 
 #: ELF64 little-endian: ``e_shoff``, then ``e_shentsize`` and ``e_shnum``; a section

@@ -51,6 +51,7 @@ NOT_IMPORTED_BY_A_PLAIN_RUN = (
     "scipy.linalg",
     "numpy.f2py",
     "unittest",
+    "numpy.ma",  # numba's typeof of an array asked whether it is masked (evtele._jit)
 )
 
 

@@ -247,3 +247,31 @@ def test_scipys_cython_blas_loads_alone_and_scipy_linalg_still_imports_whole():
     assert fast[7] == [1.0, 0.5]
     plain = _run(_SCIPY_CHILD, EVTELE_NUMBA_FAST_LOAD="0")  # numba's own: no stand-ins
     assert plain[:3] == [True, False, False] and plain[3:] == fast[3:]  # the same __all__
+
+
+_TYPEOF_CHILD = """
+import json, sys
+import numpy as np
+import evtele._jit  # noqa: F401
+import numba
+ro = np.arange(6.0).reshape(2, 3)
+ro.setflags(write=False)
+arrays = [np.eye(3), np.asfortranarray(np.eye(3)), np.eye(4)[::2], ro,
+          np.zeros(3, dtype=np.int32), np.zeros((2, 2), dtype=np.complex128), np.float64(1.0)]
+types_before = [str(numba.typeof(a)) for a in arrays]
+masked_before = "numpy.ma" in sys.modules
+try:
+    numba.typeof(np.ma.masked_array(np.eye(2)))
+    refused = None
+except numba.core.errors.NumbaTypeError as err:
+    refused = str(err)
+print(json.dumps([masked_before, types_before, refused, [str(numba.typeof(a)) for a in arrays]]))
+"""
+
+
+def test_typeof_of_arrays_is_numbas_without_importing_numpy_ma():
+    fast = _run(_TYPEOF_CHILD)
+    plain = _run(_TYPEOF_CHILD, EVTELE_NUMBA_FAST_LOAD="0")
+    assert fast[0] is False and plain[0] is True  # numba's own imports numpy.ma at once
+    assert fast[1:] == plain[1:]  # the same types; a masked array still refused
+    assert "MaskedArray" in fast[2] and fast[1] == fast[3]
