@@ -284,3 +284,39 @@ def test_numbas_extensions_wait_for_a_compilation(tmp_path):
     assert child() == [False, True, 2.0]  # new_kernel compiled: extensions first
     assert child() == [False, False, 2.0]  # new_kernel from its cache: none
     assert child(EVTELE_NUMBA_FAST_LOAD="0") == [True, True, 2.0]
+
+
+def test_the_summarys_package_versions_are_importlib_metadatas(tmp_path, monkeypatch):
+    """``installed_version`` reads METADATA's header lines (the summary's versions,
+    after the loop) instead of parsing the whole file; the same answer as
+    ``importlib.metadata.version`` for every installed distribution, and for
+    METADATA files it does not read itself."""
+    from importlib import metadata
+
+    from evtele.sim.episode import installed_version
+
+    names = {d.metadata["Name"] for d in metadata.distributions()}
+    assert len(names) > 20
+    for name in names:
+        assert installed_version(name) == metadata.version(name), name
+    odd = {
+        "folded": "Metadata-Version: 2.1\nName: folded\nVersion: 1.0\n .post1\n\nbody\n",
+        "late": "Metadata-Version: 2.1\nName: late\nSummary: x\n\nVersion: 9\n",
+        "spaced": "Metadata-Version: 2.1\nName: spaced\nVERSION:  \t2.0 \n",
+        "crlf": "Metadata-Version: 2.1\r\nName: crlf\r\nVersion: 3.0\r\n",
+    }
+    for name, text in odd.items():
+        info = tmp_path / f"{name}-0.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(text, newline="")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in odd:
+        try:
+            expected = metadata.version(name)
+        except KeyError:  # no Version header: importlib.metadata's own error
+            with pytest.raises(KeyError):
+                installed_version(name)
+            continue
+        assert installed_version(name) == expected, name
+    with pytest.raises(metadata.PackageNotFoundError):
+        installed_version("no-such-distribution-here")

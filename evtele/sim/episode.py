@@ -822,7 +822,36 @@ def package_versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0]}
     for n in names:
         try:
-            out[n] = metadata.version(n)
+            out[n] = installed_version(n)
         except metadata.PackageNotFoundError:
             out[n] = "not installed"
     return out
+
+
+#: A header line of a METADATA file as the e-mail parser that importlib.metadata
+#: uses reads one: printable characters other than ':' and space, then ':'.
+_HEADER_NAME = frozenset(chr(c) for c in range(0x21, 0x7F)) - {":"}
+
+
+def installed_version(name: str) -> str:
+    """``importlib.metadata.version(name)``, read from the METADATA file's header
+    lines instead of parsing the whole file as an e-mail (its description and
+    licence: 62 kB for scipy, 0.006 s for the summary's eight packages); anything
+    that is not a plain header before ``Version`` is left to importlib.metadata."""
+    from importlib import metadata
+
+    dist = metadata.distribution(name)
+    text = dist.read_text("METADATA") or dist.read_text("PKG-INFO")  # as importlib reads it
+    if text:
+        lines = text.split("\n")
+        for i, line in enumerate(lines):
+            key, colon, value = line.partition(":")
+            if not colon or not key or not _HEADER_NAME.issuperset(key) or "\r" in line:
+                break
+            if key.lower() == "version":
+                following = lines[i + 1] if i + 1 < len(lines) else ""
+                value = value.lstrip(" \t")
+                if following[:1] not in (" ", "\t") and value.isascii() and value:
+                    return value
+                break
+    return dist.version  # type: ignore[no-any-return]
