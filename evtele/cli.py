@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import gc
 import math
 import os
@@ -877,6 +878,12 @@ FAST_EXIT_COMMANDS = frozenset({"run"})
 FAST_EXIT_ENV = "EVTELE_FAST_EXIT"
 
 
+def _import_command(args: argparse.Namespace) -> None:
+    """Import the modules the command needs first, while the start-up lasts."""
+    if args.cmd == "run":
+        import evtele.sim.episode  # noqa: F401  # what cmd_run imports first, before the collector
+
+
 def _start_up_done(args: argparse.Namespace) -> None:
     """The start-up is over: freeze what it allocated, and collect garbage again.
 
@@ -886,9 +893,7 @@ def _start_up_done(args: argparse.Namespace) -> None:
     collector's passes over them were 0.03 s of a fresh ``evtele run``. Frozen
     (:func:`gc.freeze`), later passes skip them too.
     """
-    if args.cmd == "run":
-        import evtele.sim.episode  # noqa: F401  # what cmd_run imports first, before the collector
-
+    _import_command(args)
     gc.freeze()
     gc.enable()
 
@@ -931,13 +936,25 @@ def entry() -> NoReturn:
     """The ``evtele`` console script, ``python -m evtele`` and ``python -m evtele.cli``.
 
     :func:`main`, with the start-up's garbage collection deferred (see
-    :func:`_start_up_done`) and, after the commands in :data:`FAST_EXIT_COMMANDS`,
-    a fast exit (see :func:`_exit_now`).
+    :func:`_start_up_done`), the start-up's dataclasses made from stored code
+    objects (see :mod:`evtele._dataclass_code`) and, after the commands in
+    :data:`FAST_EXIT_COMMANDS`, a fast exit (see :func:`_exit_now`).
     """
+    from evtele._dataclass_code import cached_dataclass_code
+
     gc.disable()
+    start_up = contextlib.ExitStack()
+    start_up.enter_context(cached_dataclass_code())
+
+    def started(args: argparse.Namespace) -> None:
+        _import_command(args)
+        start_up.close()  # dataclasses compile as always from here on
+        _start_up_done(args)
+
     try:
-        code, cmd = _dispatch(sys.argv[1:], _start_up_done)
+        code, cmd = _dispatch(sys.argv[1:], started)
     finally:
+        start_up.close()
         gc.enable()
     if _fast_exit_ok(cmd):
         _exit_now(code)

@@ -320,3 +320,108 @@ def test_the_summarys_package_versions_are_importlib_metadatas(tmp_path, monkeyp
         assert installed_version(name) == expected, name
     with pytest.raises(metadata.PackageNotFoundError):
         installed_version("no-such-distribution-here")
+
+
+_DATACLASS_CHILD = """
+import builtins, dataclasses, hashlib, json, marshal, sys
+from pathlib import Path
+compiled = []
+_exec = builtins.exec
+def counting_exec(source, *a, **k):
+    if isinstance(source, str) and source.startswith("def __create_fn__("):
+        compiled.append(source)  # dataclasses' own: exec compiles the text
+    return _exec(source, *a, **k)
+builtins.exec = counting_exec
+stdlib = dataclasses._create_fn
+from evtele._dataclass_code import cached_dataclass_code
+with cached_dataclass_code(Path(sys.argv[1])):
+    import evtele.cli as cli
+    cli.build_parser()
+    import evtele.sim.episode
+restored = dataclasses._create_fn is stdlib
+methods = {}
+for name, mod in sorted(sys.modules.items()):
+    if not name.startswith("evtele"):
+        continue
+    for cls in vars(mod).values():
+        if isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == name:
+            for m in ("__init__", "__repr__", "__eq__", "__setattr__", "__delattr__", "__hash__"):
+                fn = getattr(cls.__dict__.get(m), "__wrapped__", cls.__dict__.get(m))
+                if fn is not None:
+                    code = marshal.dumps(fn.__code__) + repr(fn.__annotations__).encode()
+                    methods[f"{cls.__qualname__}.{m}"] = hashlib.sha256(code).hexdigest()
+from evtele.estimation.belief import Gaussian
+import numpy as np
+g = Gaussian(np.zeros(2), np.eye(2))
+try:
+    g.mean = None
+    frozen = False
+except dataclasses.FrozenInstanceError:
+    frozen = True
+print(json.dumps([len(set(compiled)), restored, methods, repr(g)[:40], frozen]))
+"""
+
+
+def test_dataclasses_made_from_stored_code_have_the_same_methods(tmp_path):
+    """The start-up's dataclasses reuse code objects kept in a file (the compile
+    was a third of evtele's import time): the first start compiles and stores
+    them, the next compiles none; every method's code object (and annotations)
+    is the one the standard library makes (``EVTELE_DATACLASS_CODE=0``)."""
+    from evtele._dataclass_code import CACHE_ENV
+
+    store = tmp_path / "code.marshal"
+
+    def child(**env: str) -> list:
+        r = subprocess.run(
+            [sys.executable, "-c", _DATACLASS_CHILD, str(store)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=_env(**env),
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    plain = child(**{CACHE_ENV: "0"})
+    assert not store.exists() and plain[0] > 100 and plain[1]  # the standard library's
+    first = child()
+    assert store.is_file() and first[0] == 0 and first[1]  # compiled here, and stored
+    stored = store.stat()
+    again = child()
+    assert store.stat().st_ino == stored.st_ino  # nothing new to store: nothing compiled
+    assert again[1] and len(plain[2]) > 100
+    assert again[2:] == first[2:] == plain[2:]  # the same code objects and behaviour
+    assert plain[4] is True
+    store.write_bytes(b"\0garbage")
+    assert child()[2:] == plain[2:]  # a bad file: compiled again
+    assert store.stat().st_ino != stored.st_ino
+
+
+_ENTRY_RESTORES = """
+import dataclasses, sys
+stdlib = dataclasses._create_fn
+import evtele.cli as cli
+seen = []
+def fake_run(args):
+    seen.append(dataclasses._create_fn is stdlib)
+    return 0
+cli.cmd_run = fake_run
+sys.argv = ["evtele", "run"]
+try:
+    cli.entry()
+except SystemExit:
+    pass
+print("RESTORED", seen)
+"""
+
+
+def test_the_entry_point_makes_dataclasses_as_usual_once_the_command_runs():
+    r = subprocess.run(
+        [sys.executable, "-c", _ENTRY_RESTORES],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=_env(**{cli.FAST_EXIT_ENV: "0"}),
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "RESTORED [True]" in r.stdout
