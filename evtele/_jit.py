@@ -21,8 +21,16 @@ ELF symbol table (the same set: a test compares them), and the bitcode is parsed
 only if a compilation links the kernel in (see :class:`_LazyLinkingLibrary`);
 other object formats are parsed as numba does.
 
-``EVTELE_NUMBA_FAST_LOAD=0`` in the environment turns this off (numba's own
-loading throughout); the loaded machine code is the same either way.
+Three more things a fresh process spent before or at its first kernel call:
+numba compiles its runtime's LLVM module (NRT) in every process, whose machine
+code is now kept beside the kernels' cache entries (:func:`_initialize_runtime`);
+numba's ``typeof`` of an array imported ``numpy.ma`` to ask whether the array is
+masked (:func:`_typeof_arrays_without_numpy_ma`); and numba's compiled BLAS
+calls import ``scipy.linalg.cython_blas``, which ran all of ``scipy.linalg``
+first, where the two Cython modules now load alone (:func:`_defer_scipy_linalg`).
+
+``EVTELE_NUMBA_FAST_LOAD=0`` in the environment turns all of this off (numba's
+own loading throughout); the loaded machine code is the same either way.
 
 numba's configuration imports PyYAML, where it is installed, to read a
 ``.numba_config.yaml`` in the working directory should there be one; importing
