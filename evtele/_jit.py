@@ -89,9 +89,20 @@ from numba.core.codegen import JITCodeLibrary  # noqa: E402
 __all__ = ["njit", "fast_load_enabled", "elf_defined_symbols"]
 
 
+#: The numba releases whose internals the fast load was written and tested against
+#: (major.minor). Any other release loads its cache numba's own way: the fast load
+#: replaces private functions of numba's, which a new release may change.
+TESTED_NUMBA = ("0.68",)
+
+
+def _tested_numba(version: str) -> bool:
+    return ".".join(version.split(".")[:2]) in TESTED_NUMBA
+
+
 def fast_load_enabled() -> bool:
-    """Whether kernels decorated from now on load from the cache without a refresh."""
-    return os.environ.get("EVTELE_NUMBA_FAST_LOAD", "1") != "0"
+    """Whether kernels decorated from now on load from the cache without a refresh:
+    on the numba releases in :data:`TESTED_NUMBA`, unless ``EVTELE_NUMBA_FAST_LOAD=0``."""
+    return os.environ.get("EVTELE_NUMBA_FAST_LOAD", "1") != "0" and _tested_numba(numba.__version__)
 
 
 #: scipy's BLAS and LAPACK for Cython, whose function pointers numba's compiled

@@ -275,3 +275,19 @@ def test_typeof_of_arrays_is_numbas_without_importing_numpy_ma():
     assert fast[0] is False and plain[0] is True  # numba's own imports numpy.ma at once
     assert fast[1:] == plain[1:]  # the same types; a masked array still refused
     assert "MaskedArray" in fast[2] and fast[1] == fast[3]
+
+
+def test_fast_load_only_on_the_numba_releases_it_was_tested_against(monkeypatch):
+    """The fast load replaces private functions of numba's: a release it was not
+    tested against (a newer numba allowed by pyproject's floor) loads numba's way."""
+    from evtele import _jit
+
+    assert _jit._tested_numba("0.68.1") and _jit._tested_numba("0.68.0rc1")
+    assert not _jit._tested_numba("0.69.0") and not _jit._tested_numba("0.6.8")
+    monkeypatch.delenv("EVTELE_NUMBA_FAST_LOAD", raising=False)
+    monkeypatch.setattr(_jit.numba, "__version__", "0.70.0")
+    assert not _jit.fast_load_enabled()
+    monkeypatch.setattr(_jit.numba, "__version__", "0.68.1")
+    assert _jit.fast_load_enabled()
+    monkeypatch.setenv("EVTELE_NUMBA_FAST_LOAD", "0")
+    assert not _jit.fast_load_enabled()
