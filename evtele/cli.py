@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import contextlib
 import gc
 import math
 import os
@@ -878,12 +877,6 @@ FAST_EXIT_COMMANDS = frozenset({"run"})
 FAST_EXIT_ENV = "EVTELE_FAST_EXIT"
 
 
-def _import_command(args: argparse.Namespace) -> None:
-    """Import the modules the command needs first, while the start-up lasts."""
-    if args.cmd == "run":
-        import evtele.sim.episode  # noqa: F401  # what cmd_run imports first, before the collector
-
-
 def _start_up_done(args: argparse.Namespace) -> None:
     """The start-up is over: freeze what it allocated, and collect garbage again.
 
@@ -893,7 +886,9 @@ def _start_up_done(args: argparse.Namespace) -> None:
     collector's passes over them were 0.03 s of a fresh ``evtele run``. Frozen
     (:func:`gc.freeze`), later passes skip them too.
     """
-    _import_command(args)
+    if args.cmd == "run":
+        import evtele.sim.episode  # noqa: F401  # what cmd_run imports first, before the collector
+
     gc.freeze()
     gc.enable()
 
@@ -936,25 +931,13 @@ def entry() -> NoReturn:
     """The ``evtele`` console script, ``python -m evtele`` and ``python -m evtele.cli``.
 
     :func:`main`, with the start-up's garbage collection deferred (see
-    :func:`_start_up_done`), the start-up's dataclasses made from stored code
-    objects (see :mod:`evtele._dataclass_code`) and, after the commands in
-    :data:`FAST_EXIT_COMMANDS`, a fast exit (see :func:`_exit_now`).
+    :func:`_start_up_done`) and, after the commands in :data:`FAST_EXIT_COMMANDS`,
+    a fast exit (see :func:`_exit_now`).
     """
-    from evtele._dataclass_code import cached_dataclass_code
-
     gc.disable()
-    start_up = contextlib.ExitStack()
-    start_up.enter_context(cached_dataclass_code())
-
-    def started(args: argparse.Namespace) -> None:
-        _import_command(args)
-        start_up.close()  # dataclasses compile as always from here on
-        _start_up_done(args)
-
     try:
-        code, cmd = _dispatch(sys.argv[1:], started)
+        code, cmd = _dispatch(sys.argv[1:], _start_up_done)
     finally:
-        start_up.close()
         gc.enable()
     if _fast_exit_ok(cmd):
         _exit_now(code)
