@@ -143,3 +143,138 @@ def test_a_refused_ekf_call_falls_back_to_the_numba_kernel() -> None:
     a, c = fast.predict(b, u), slow.predict(b, u)
     assert a.mean.tobytes() == c.mean.tobytes() and a.cov.tobytes() == c.cov.tobytes()
     assert fast._native is False
+
+
+# ------------------------------------------------------------- the Riccati sweep
+def _sweep_or_skip():
+    _loop_or_skip()
+    sweep = native.backward_sweep()
+    if sweep is None:
+        pytest.fail("the extension has no backward_sweep")
+    return sweep
+
+
+def _sweep_args(rng, T, nx, nu, *, mu=1e-6, gaps=False, tight=True):
+    """Arguments of ``backward_sweep`` for a random iLQG problem of ``T`` knots: stable
+    Jacobians, positive definite cost Hessians, a terminal value, and (``tight``) a
+    torque box that the unconstrained steps leave at many knots."""
+
+    def spd(n, scale):
+        a = rng.standard_normal((T, n, n))
+        return scale * (np.einsum("tij,tkj->tik", a, a) / n + 0.5 * np.eye(n))
+
+    Fx = np.eye(nx) + 0.05 * rng.standard_normal((T, nx, nx))
+    Fu = 0.1 * rng.standard_normal((T, nx, nu))
+    lx, lu = rng.standard_normal((T, nx)), rng.standard_normal((T, nu))
+    lxx, luu = spd(nx, 1.0), spd(nu, 0.1)
+    lux = 0.01 * rng.standard_normal((T, nu, nx))
+    Vx, Vxx = np.zeros((T + 1, nx)), np.zeros((T + 1, nx, nx))
+    Vx[T] = rng.standard_normal(nx)
+    a = rng.standard_normal((nx, nx))
+    Vxx[T] = a @ a.T + np.eye(nx)
+    us = rng.standard_normal((T, nu))
+    half = 0.5 if tight else 1e3
+    lohi = np.stack([us.min(axis=0) - half, us.max(axis=0) + half])
+    side = rng.integers(-1, 2, size=(T, nu)).astype(np.int8)
+    g = 1e-3 * rng.standard_normal((T + 1, nx)) if gaps else np.zeros((T + 1, nx))
+    return [
+        T - 1, mu, 1e-9, Fx, Fu, lx, lu, lxx, luu, lux, Vx, Vxx,
+        np.zeros((T, nu)), np.zeros((T, nu, nx)), us, lohi, True,
+        np.zeros(nx), np.zeros(nu), np.zeros((nx, nx)), np.zeros((nu, nu)),
+        np.zeros((nu, nx)), np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nx, nx)),
+        np.zeros((nx, nu)), np.zeros(nu), np.zeros(2), g, gaps,
+        np.zeros((3 * nu + 10, nu)), np.zeros(nu, dtype=np.bool_), 1e-9,
+        np.zeros(1, dtype=np.int64), side,
+    ]  # fmt: skip
+
+
+def _both(sweep, args):
+    """The C++ and the numba sweep on copies of ``args``: ``(result, arrays)`` of each."""
+    from evtele.control import _kernels as kern
+
+    out = []
+    for fn in (sweep, kern.backward_sweep):
+        a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+        out.append((tuple(fn(*a)), [x for x in a if isinstance(x, np.ndarray)]))
+    return out
+
+
+@pytest.mark.parametrize(("nx", "nu"), [(4, 2), (12, 6), (14, 7), (6, 3), (24, 12)])
+@pytest.mark.parametrize("gaps", [False, True])
+def test_c_sweep_equals_the_numba_kernel_bit_for_bit(nx, nu, gaps) -> None:
+    """Every output array, the return code and knot, on the shipped robots' sizes (compiled
+    as constants) and others; box steps solved in the sweep and knots left to the QP."""
+    sweep = _sweep_or_skip()
+    rng = np.random.default_rng(100 * nx + nu + int(gaps))
+    codes, boxed = set(), 0
+    for trial in range(6):
+        args = _sweep_args(rng, 40, nx, nu, gaps=gaps, tight=trial > 0)
+        (rc, ac), (rn, an) = _both(sweep, args)
+        assert rc == rn
+        for x, y in zip(ac, an, strict=True):
+            assert x.tobytes() == y.tobytes()
+        codes.add(rn[0])
+        boxed += int(an[-2][0])
+    # the cases worth comparing happened: a full sweep, a stop for the QP, box steps
+    assert {0, 1} <= codes and boxed > 0
+
+
+def test_c_sweep_reports_a_hessian_that_is_not_positive_definite() -> None:
+    sweep = _sweep_or_skip()
+    args = _sweep_args(np.random.default_rng(3), 20, 4, 2, mu=-1e6)
+    (rc, ac), (rn, an) = _both(sweep, args)
+    assert rc == rn == (2, 19)
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(ac, an, strict=True))
+
+
+def test_a_refused_sweep_falls_back_to_the_numba_kernel() -> None:
+    """The solver's sweep: the C++ one; given an array it refuses (checked before it
+    computes), the numba kernel, with the same numbers."""
+    from evtele.control import _kernels as kern
+    from evtele.control.costs import QuadraticCost
+    from evtele.control.ilqg import ILQGSolver
+
+    sweep = _sweep_or_skip()
+    args = _sweep_args(np.random.default_rng(5), 20, 4, 2)
+    bad = list(args)
+    bad[3] = np.asfortranarray(args[3])  # Fx not C-contiguous
+    with pytest.raises((ValueError, BufferError)):
+        sweep(*bad)
+    bad = list(args)
+    bad[-1] = args[-1].astype(np.int16)  # side of the wrong type
+    with pytest.raises(ValueError, match="side"):
+        sweep(*bad)
+    robot = load_robot("two_link_arm")
+    solver = ILQGSolver(robot, QuadraticCost(0.0, [1e-4, 1e-4], 1e4, np.zeros(4)))
+    assert solver._sweep() is sweep
+    ref = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+    expected = kern.backward_sweep(*ref)
+    got = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+    got[3] = np.asfortranarray(got[3])
+    assert solver._run_sweep(solver._sweep(), tuple(got)) == expected
+    assert solver._sweep() is kern.backward_sweep  # that solver keeps the kernel
+    for x, y in zip(got, ref, strict=True):
+        if isinstance(x, np.ndarray):
+            assert x.tobytes() == y.tobytes()
+
+
+def test_c_sweep_raises_where_the_numba_kernel_divides_by_zero() -> None:
+    """A box step on a Hessian with an infinite diagonal: numba raises ZeroDivisionError
+    (its Python error model); the solver's C++ sweep raises it at the same knot."""
+    from evtele.control import _kernels as kern
+    from evtele.control.costs import QuadraticCost
+    from evtele.control.ilqg import ILQGSolver
+
+    sweep = _sweep_or_skip()
+    args = _sweep_args(np.random.default_rng(9), 10, 4, 2)
+    args[8][-1, 0, 0] = np.inf  # luu of the last knot, the first one swept
+    args[14][:] = 0.0  # us
+    args[15][:] = [[-1e-12, -1e-12], [1e-12, 1e-12]]  # every step leaves this box
+    a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+    assert tuple(sweep(*a)) == (kern.SWEEP_ZERO_DIVISION, 9)
+    with pytest.raises(ZeroDivisionError):
+        kern.backward_sweep(*[x.copy() if isinstance(x, np.ndarray) else x for x in args])
+    robot = load_robot("two_link_arm")
+    solver = ILQGSolver(robot, QuadraticCost(0.0, [1e-4, 1e-4], 1e4, np.zeros(4)))
+    with pytest.raises(ZeroDivisionError):
+        solver._run_sweep(solver._sweep(), tuple(args))

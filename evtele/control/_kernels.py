@@ -28,6 +28,8 @@ from evtele._linalg import cholesky_lower, euler_step_jacobians, forward_substit
 SWEEP_DONE = 0
 SWEEP_NEEDS_QP = 1
 SWEEP_NOT_PD = 2
+#: Only from the C++ sweep (evtele.native): where this kernel raises ZeroDivisionError.
+SWEEP_ZERO_DIVISION = 3
 
 
 @njit(cache=True)

@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -295,6 +296,7 @@ class ILQGSolver:
         self._qp_kkt_tol = 1e-9
         self._n_proxsuite = 0
         self._adaptive_fuse = self.dynamics.has_limits
+        self._native_sweep: Any = None  # the C++ sweep, False: none, None: not looked up yet
 
     def _workspace(self, T: int) -> _Workspace:
         if self._ws is None or self._ws.capacity < T:
@@ -654,6 +656,29 @@ class ILQGSolver:
         np.clip(us, lo, hi, out=us)
 
     # ------------------------------------------------------------ backward
+    def _sweep(self) -> Any:
+        """The Riccati sweep: the C++ one of :mod:`evtele.native` (the same numbers)
+        when it is available, else the numba kernel."""
+        if self._native_sweep is None:
+            from evtele import native
+
+            self._native_sweep = native.backward_sweep() or False
+        return self._native_sweep or kern.backward_sweep
+
+    def _run_sweep(self, sweep: Any, args: tuple[Any, ...]) -> tuple[int, int]:
+        """``sweep(*args)``; the numba kernel if the C++ sweep refuses its arguments
+        (it checks them all before it computes), ZeroDivisionError where it would raise."""
+        if sweep is kern.backward_sweep:
+            return sweep(*args)  # type: ignore[no-any-return]
+        try:
+            code, t = sweep(*args)
+        except (ValueError, TypeError, BufferError):
+            self._native_sweep = False
+            return kern.backward_sweep(*args)  # type: ignore[no-any-return]
+        if code == kern.SWEEP_ZERO_DIVISION:  # where the numba kernel raises
+            raise ZeroDivisionError("division by zero")
+        return code, t
+
     def _backward(
         self,
         ws: _Workspace,
@@ -684,8 +709,9 @@ class ILQGSolver:
         Vx, Vxx = ws.Vx[: T + 1], ws.Vxx[: T + 1]
         t = T - 1
         nqp, tq = 0, 0.0
+        sweep = self._sweep()
         while t >= 0:
-            code, t = kern.backward_sweep(
+            args = (
                 t,
                 mu,
                 xreg,
@@ -722,6 +748,7 @@ class ILQGSolver:
                 ws.nbox,
                 ws.side,
             )
+            code, t = self._run_sweep(sweep, args)
             if code == kern.SWEEP_DONE:
                 break
             if code == kern.SWEEP_NOT_PD:

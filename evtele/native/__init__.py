@@ -21,6 +21,14 @@ through the BLAS ``dgemm`` that numba's matrix product calls (scipy's
 ``cython_blas``, with numba's arguments), so the beliefs are the kernel's bit for
 bit (tests/test_native.py, every shipped robot).
 
+:func:`backward_sweep` is iLQG's Riccati recursion
+(:func:`~evtele.control._kernels.backward_sweep`, about 1.3 us a knot on the arm in
+numba, a quarter of the loop's compiled work) with the box step of its knots, the
+kernel's operations in its order (no FMA contraction, the same loops: only the
+shipped robots' sizes are compile-time constants), so every number is the kernel's
+(tests/test_native.py compares the bits on random inputs, box steps and gaps
+included); 0.36 instead of 1.34 us a knot on the arm.
+
 The extension is compiled with the system's C++ compiler against the
 installed Pinocchio's headers and library (and Eigen's headers, the
 ``cmeel-eigen`` package), once per Pinocchio version and source, into
@@ -46,7 +54,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["rollout_loop", "ekf_predict", "dgemm_capsule", "status"]
+__all__ = ["rollout_loop", "ekf_predict", "backward_sweep", "dgemm_capsule", "status"]
 
 _SOURCE = Path(__file__).with_name("pinloop.cpp")
 #: Pinocchio's interface definitions (its CMake targets') and ours.
@@ -108,6 +116,20 @@ def ekf_predict() -> Callable[..., None] | None:
     if mod is None or dgemm_capsule() is None:
         return None
     return getattr(mod, "ekf_predict", None)
+
+
+def backward_sweep() -> Callable[..., tuple[int, int]] | None:
+    """iLQG's Riccati sweep :func:`evtele.control._kernels.backward_sweep` in C++
+    (the same arguments and numbers), or ``None`` without the extension.
+
+    It returns ``(code, t)`` as the kernel does, except the code
+    ``evtele.control._kernels.SWEEP_ZERO_DIVISION`` (3): the kernel would have
+    raised ``ZeroDivisionError`` at knot ``t`` (a box step of a Hessian with an
+    infinite diagonal). It checks
+    every array's type and shape before it computes and raises ``ValueError`` (or
+    ``BufferError`` for a read-only or non-contiguous one) otherwise."""
+    mod = _module()
+    return None if mod is None else getattr(mod, "backward_sweep", None)
 
 
 def dgemm_capsule() -> Any:
