@@ -102,3 +102,44 @@ def test_violation_is_measured_from_x_true() -> None:
     v = joint_limit_violation(x, lo, hi)
     assert v["joint_limit_violation"] == pytest.approx(0.25)
     assert v["joint_limit_violation_steps"] == 2 and v["joint_limit_violation_joint"] == 0
+
+
+def test_the_compiled_inside_check_is_numpys_comparison(rng) -> None:
+    """``_inside`` (the skip of the penalty where it is exactly 0) answers as numpy's
+    ``(q >= lo).all() and (q <= hi).all()`` does: on the bounds, past them by one ulp,
+    at a NaN, with unlimited joints, on a view of more rows than it checks."""
+    _, pen = _penalised()
+    lo, hi = pen.q_lo, pen.q_hi
+
+    def numpy_inside(xs, n):
+        q = xs[:n, : pen.nq]
+        return bool((q >= lo).all() and (q <= hi).all())
+
+    base = rng.uniform(-0.9, 0.9, (8, 4))
+    cases = [base]
+    for value in (hi[0], lo[0], np.nextafter(hi[0], 2.0), np.nextafter(lo[0], -2.0), np.nan):
+        x = base.copy()
+        x[5, 0] = value
+        cases.append(x)
+    x = base.copy()
+    x[2, 1] = 1e300  # joint 2 is unlimited
+    cases.append(x)
+    x = base.copy()
+    x[:, 2:] = np.nan  # velocities are not positions
+    cases.append(x)
+    answers = set()
+    for xs in cases:
+        for n in (8, 5, 6):
+            assert pen._inside(xs, n) == numpy_inside(xs, n)
+            answers.add(pen._inside(xs, n))
+        assert pen._inside(np.asfortranarray(xs), 8) == numpy_inside(xs, 8)
+    assert answers == {True, False}
+    # where it skips, the totals and derivatives are the base cost's bit for bit
+    base_cost, pen = _penalised()
+    xs, us = rng.uniform(-0.5, 0.5, (6, 4)), rng.standard_normal((5, 2))
+    d0, d1 = StageDerivatives.zeros(5, 4, 2), StageDerivatives.zeros(5, 4, 2)
+    base_cost.derivatives_batch(0, xs, us, d0)
+    pen.derivatives_batch(0, xs, us, d1)
+    for a, b in zip((d0.lx, d0.lxx, d0.vx, d0.vxx), (d1.lx, d1.lxx, d1.vx, d1.vxx), strict=True):
+        assert a.tobytes() == b.tobytes()
+    assert pen.total(0, xs, us) == base_cost.total(0, xs, us)

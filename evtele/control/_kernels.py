@@ -192,6 +192,20 @@ def euler_knot_jac(t, tab):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def rows_inside(xs, n_rows, lo, hi):  # pragma: no cover - compiled
+    """``(xs[:n_rows, :nq] >= lo).all() and (xs[:n_rows, :nq] <= hi).all()``, ``nq = len(lo)``
+    (False at a NaN, as numpy's comparisons): numpy's four calls on a horizon of positions
+    cost 20-40 us, this loop a few."""
+    nq = lo.shape[0]
+    for t in range(n_rows):
+        for j in range(nq):
+            q = xs[t, j]
+            if not (q >= lo[j] and q <= hi[j]):
+                return False
+    return True
+
+
+@njit(cache=True)
 def add_gap_term(t, Vx, Vxx, gaps):  # pragma: no cover - compiled
     """``Vx[t] += Vxx[t] gaps[t]``: the value gradient at the far side of a gap (FDDP)."""
     nx = Vx.shape[1]

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from evtele.control import _kernels as kern
 from evtele.control.costs import Cost, StageDerivatives
 from evtele.errors import DimensionError
 
@@ -90,6 +91,14 @@ class JointLimitPenalty(Cost):
         self.weight = float(weight)
         self.terminal_weight = float(terminal_weight)
 
+    def _inside(self, xs: np.ndarray, n_rows: int) -> bool:
+        """Whether the positions of ``xs[:n_rows]`` are all inside the shrunk limits (a
+        NaN is not), where the penalty, its gradient and Hessian are exactly 0."""
+        if xs.ndim != 2 or xs.shape[0] < n_rows or xs.shape[1] < self.nq:
+            q = xs[:n_rows, : self.nq]  # numpy says what is wrong
+            return bool((q >= self.q_lo).all() and (q <= self.q_hi).all())
+        return bool(kern.rows_inside(xs, n_rows, self.q_lo, self.q_hi))
+
     def _excess(self, q: np.ndarray) -> np.ndarray:
         """Signed excess past the shrunk limits (0 inside), same shape as ``q [..., nq]``."""
         return np.maximum(q - self.q_hi, 0.0) - np.maximum(self.q_lo - q, 0.0)
@@ -142,8 +151,7 @@ class JointLimitPenalty(Cost):
     def total(self, k0: int, xs: np.ndarray, us: np.ndarray) -> float:
         J = self.base.total(k0, xs, us)
         T = us.shape[0]
-        q = xs[: T + 1, : self.nq]
-        if (q >= self.q_lo).all() and (q <= self.q_hi).all():
+        if self._inside(xs, T + 1):
             return J  # no state past the shrunk limits: every excess is 0 (a NaN: below)
         p = float(np.sum(self.penalty(xs[:T, : self.nq])))
         p += float(self.penalty(xs[T, : self.nq], self.terminal_weight))
@@ -155,6 +163,8 @@ class JointLimitPenalty(Cost):
     ) -> None:
         self.base.derivatives_batch(k0, xs, us, out)
         T = us.shape[0]
+        if self._inside(xs, T + 1):
+            return  # every excess is 0: both additions below would add nothing
         self._add_grad_hess(xs[:T, : self.nq], out.lx, out.lxx, self.weight)
         self._add_grad_hess(xs[T, : self.nq], out.vx, out.vxx, self.terminal_weight)
 
