@@ -402,6 +402,21 @@ def policy_size(
     return head + _WIDTH[float_format] * horizon * nu * (nx + 1) + CRC_SIZE
 
 
+_TRIU: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(n)``, read-only and kept per ``n``: it costs about 40 us, and
+    every estimate is encoded and decoded twice (its wire image, then the link)."""
+    iu = _TRIU.get(n)
+    if iu is None:
+        rows, cols = np.triu_indices(n)
+        rows.setflags(write=False)
+        cols.setflags(write=False)
+        iu = _TRIU[n] = (rows, cols)
+    return iu
+
+
 @dataclass(frozen=True)
 class Codec:
     """Encoder/decoder of protocol version 1; ``float_format`` is what :meth:`encode` writes."""
@@ -445,7 +460,7 @@ class Codec:
         if isinstance(msg, EstimateMsg):
             step = _check_uint(msg.step, "step", MAX_U32)
             head = _HEADER.pack(PROTOCOL_VERSION, MsgType.ESTIMATE, seq, flags, msg.nx, 0, 0, step)
-            iu = np.triu_indices(msg.nx)
+            iu = _triu(msg.nx)
             body = np.concatenate([msg.mean, msg.cov[iu]])
         elif isinstance(msg, PolicyMsg):
             k0 = _check_uint(msg.k0, "k0", MAX_U32)
@@ -652,7 +667,7 @@ class Codec:
         if msg_type == MsgType.ESTIMATE:
             mean = values[:nx]
             cov = np.zeros((nx, nx))
-            iu = np.triu_indices(nx)
+            iu = _triu(nx)
             cov[iu] = values[nx:]
             cov.T[iu] = values[nx:]
             msg = EstimateMsg(step, mean, cov)
