@@ -815,17 +815,27 @@ def write_episode(res: EpisodeResult, out_dir: str | Path, *, transport=None) ->
     return out
 
 
-def package_versions() -> dict[str, str]:
-    from importlib import metadata
+_VERSIONS: dict[str, str] = {}
 
-    names = ["evtele", "pin", "numpy", "scipy", "proxsuite", "numba", "python-can", "can-isotp"]
-    out = {"python": sys.version.split()[0]}
-    for n in names:
-        try:
-            out[n] = installed_version(n)
-        except metadata.PackageNotFoundError:
-            out[n] = "not installed"
-    return out
+
+def package_versions() -> dict[str, str]:
+    """Python's and the packages' versions for a summary (a new dict each call).
+
+    Read once per process (from the installed metadata, once per episode
+    before): an installed package does not change under a running one.
+    """
+    if not _VERSIONS:
+        from importlib import metadata
+
+        names = ["evtele", "pin", "numpy", "scipy", "proxsuite", "numba", "python-can", "can-isotp"]
+        out = {"python": sys.version.split()[0]}
+        for n in names:
+            try:
+                out[n] = installed_version(n)
+            except metadata.PackageNotFoundError:
+                out[n] = "not installed"
+        _VERSIONS.update(out)
+    return dict(_VERSIONS)
 
 
 #: A header line of a METADATA file as the e-mail parser that importlib.metadata
