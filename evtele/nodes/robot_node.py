@@ -238,14 +238,19 @@ class RobotNode:
         )
         if estimated and self.timeline.policy_at(k) is not None:
             return self.timeline.input(k, self.p_hat.mean)
+        if self.p_pending is self.p_check:
+            # law (19) on the known copy is pi~(k, x_check_k): the predictors' input, asked
+            # again this step, computed once (the same array: do not write into it)
+            return self.input_for_predictor(k)
         return self.timeline.input(k, self.p_pending.mean)
 
     def input_for_predictor(self, k: int) -> np.ndarray:
         """``pi~(k, x_check_k)`` on the known copy: the input the operator's predictor uses.
 
-        Asked twice a step (the simulator's check, then :meth:`propagate`): the second
-        time, with the same step, copy and record, it is the array of the first (do not
-        write into it).
+        Asked up to three times a step (law (19) on the known copy in
+        :meth:`applied_input`, the simulator's check, then :meth:`propagate`): after the
+        first, with the same step, copy and record, it is the array of the first (do
+        not write into it).
         """
         pc, tl = self.p_check, self.timeline
         memo = self._u_check
