@@ -278,3 +278,47 @@ def test_c_sweep_raises_where_the_numba_kernel_divides_by_zero() -> None:
     solver = ILQGSolver(robot, QuadraticCost(0.0, [1e-4, 1e-4], 1e4, np.zeros(4)))
     with pytest.raises(ZeroDivisionError):
         solver._run_sweep(solver._sweep(), tuple(args))
+
+
+def test_without_the_extension_the_solver_sweeps_with_the_numba_kernel(monkeypatch) -> None:
+    from evtele.control import _kernels as kern
+    from evtele.control.costs import QuadraticCost
+    from evtele.control.ilqg import ILQGSolver
+
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setenv("EVTELE_NATIVE", "0")
+    assert native.backward_sweep() is None
+    robot = load_robot("two_link_arm")
+    solver = ILQGSolver(robot, QuadraticCost(0.0, [1e-4, 1e-4], 1e4, np.zeros(4)))
+    assert solver._sweep() is kern.backward_sweep
+    res = solver.solve(np.array([0.3, -0.2, 0.0, 0.0]), 50)
+    assert np.isfinite(res.cost) and res.iterations > 0
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "ur5"])
+def test_solves_with_the_c_sweep_equal_those_with_the_numba_kernel(name) -> None:
+    """A whole iLQG solve (box steps and ProxSuite's knots on the UR5's torque limits)
+    gives the same policy, trajectory and counts with either sweep."""
+    from evtele.control.costs import QuadraticCost
+    from evtele.control.ilqg import ILQGSolver
+    from evtele.sim.task import default_task
+
+    _sweep_or_skip()
+    robot = load_robot(name)
+    task = default_task(name)
+    x0, goal = np.asarray(task.x0), np.asarray(task.x_goal)
+    nq = robot.nq
+    Q = np.concatenate([np.ones(nq), np.full(robot.nv, 0.01)])
+    Qf = np.concatenate([np.full(nq, 1e4), np.full(robot.nv, 1e3)])
+    out = []
+    for native_sweep in (True, False):
+        solver = ILQGSolver(robot, QuadraticCost(Q, np.full(robot.nu, 1e-4), Qf, goal))
+        if not native_sweep:
+            solver._native_sweep = False
+        res = solver.solve(x0, 60)
+        out.append(res)
+    a, b = out
+    assert a.iterations == b.iterations > 0 and a.qp_solves == b.qp_solves
+    for x, y in ((a.policy.F, b.policy.F), (a.policy.r, b.policy.r), (a.xs, b.xs)):
+        assert x.tobytes() == y.tobytes()
+    assert a.cost_history.tobytes() == b.cost_history.tobytes()
