@@ -32,6 +32,7 @@ __all__ = [
     "symmetrize",
     "forward_substitution",
     "joseph_update_kernel",
+    "joint_measurement_update",
     "kl_gaussian_kernel",
     "mahalanobis_sq_kernel",
     "propagate_cov",
@@ -206,6 +207,23 @@ def joseph_update_kernel(mean, P, innov, H, R, mean_out, P_out) -> bool:
     for i in range(n):
         for j in range(n):
             P_out[i, j] = 0.5 * (M[i, j] + M[j, i])
+    return True
+
+
+@njit(cache=True)
+def joint_measurement_update(mean, P, y, H, R, mean_out, P_out, sym_out) -> bool:
+    """The EKF's update with joint-position measurements ``y = q + w`` in one call:
+    the innovation ``y - mean[:ny]``, :func:`joseph_update_kernel`, then
+    :func:`symmetrize` of its covariance into ``sym_out`` (what a belief stores): the
+    same operations as numpy's ``y - q``, the kernel, and ``Gaussian``'s
+    symmetrisation one after the other. False if ``H P H' + R`` is not PD."""
+    ny = y.shape[0]
+    innov = np.empty(ny)
+    for i in range(ny):
+        innov[i] = y[i] - mean[i]
+    if not joseph_update_kernel(mean, P, innov, H, R, mean_out, P_out):
+        return False
+    symmetrize(P_out, sym_out)
     return True
 
 

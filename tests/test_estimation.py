@@ -292,3 +292,32 @@ def test_ekf_keeps_the_true_state_within_three_sigma(arm):
     assert np.all(per_component >= 0.99), report
     # the goal was actually approached, so the filter was tested on a moving arm
     assert np.linalg.norm(x[:2] - Q_GOAL) < 0.1, report
+
+
+@pytest.mark.parametrize("name", ["two_link_arm", "ur5"])
+def test_ekf_joint_sensor_update_is_the_generic_update_bit_for_bit(name, rng):
+    """The compiled update of the paper's joint-position sensor gives the belief the
+    generic path (measurement model, Joseph kernel, ``Gaussian``) gives, bit for bit,
+    and refuses an innovation covariance that is not positive definite as it does."""
+    from evtele.estimation.base import Estimator
+    from evtele.robot import load_robot
+
+    robot = load_robot(name)
+    nq, nx = robot.nq, robot.nx
+    R = PiecewiseNoise(MEASUREMENT_STD**2 * np.eye(nq), [(3, 6, 50.0)])
+    ekf = ExtendedKalmanFilter(robot, JointPositionMeasurement(robot), 1e-8 * np.eye(nx), R)
+    for k in range(8):
+        a = rng.standard_normal((nx, nx))
+        belief = Gaussian(rng.standard_normal(nx), 1e-3 * (a @ a.T) + 1e-6 * np.eye(nx), k)
+        y = belief.mean[:nq] + 0.01 * rng.standard_normal(nq)
+        fast, generic = ekf.update(belief, y), Estimator.update(ekf, belief, y)
+        assert fast.k == generic.k == k
+        assert fast.mean.tobytes() == generic.mean.tobytes()
+        assert fast.cov.tobytes() == generic.cov.tobytes()
+        assert not fast.mean.flags.writeable and not fast.cov.flags.writeable
+    neg = ConstantNoise(np.eye(nq))
+    object.__setattr__(neg, "matrix", -np.eye(nq))  # past validation: H P H' + R not PD
+    ekf.R = neg
+    for update in (ekf.update, lambda b, y: Estimator.update(ekf, b, y)):
+        with pytest.raises(EvteleError, match="not positive definite"):
+            update(Gaussian(np.zeros(nx), 1e-6 * np.eye(nx), 0), np.zeros(nq))

@@ -206,6 +206,17 @@ def rows_inside(xs, n_rows, lo, hi):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def vector_inside(x, lo, hi):  # pragma: no cover - compiled
+    """:func:`rows_inside` of one state ``x [nx]``:
+    ``(x[:nq] >= lo).all() and (x[:nq] <= hi).all()``."""
+    for j in range(lo.shape[0]):
+        q = x[j]
+        if not (q >= lo[j] and q <= hi[j]):
+            return False
+    return True
+
+
+@njit(cache=True)
 def add_gap_term(t, Vx, Vxx, gaps):  # pragma: no cover - compiled
     """``Vx[t] += Vxx[t] gaps[t]``: the value gradient at the far side of a gap (FDDP)."""
     nx = Vx.shape[1]

@@ -111,7 +111,11 @@ class JointLimitPenalty(Cost):
     # ------------------------------------------------------------ per step
     def stage(self, k: int, x: np.ndarray, u: np.ndarray) -> float:
         q = np.asarray(x)[: self.nq]
-        if (q >= self.q_lo).all() and (q <= self.q_hi).all():
+        if (
+            kern.vector_inside(x, self.q_lo, self.q_hi)
+            if type(x) is np.ndarray and x.ndim == 1 and x.shape[0] >= self.nq
+            else bool((q >= self.q_lo).all() and (q <= self.q_hi).all())
+        ):
             # inside the shrunk limits the penalty is exactly +0.0 (a NaN: below)
             return self.base.stage(k, x, u) + 0.0
         return self.base.stage(k, x, u) + float(self.penalty(q))

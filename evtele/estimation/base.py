@@ -50,6 +50,12 @@ class Estimator(ABC):
         """Return the updated ``(mean, cov)`` after measuring ``y`` at step ``k``."""
 
 
+_NOT_PD = (
+    "innovation covariance H P H' + R is not positive definite; check the "
+    "measurement-noise covariance R (it must be positive definite)"
+)
+
+
 def joseph_update(
     mean: np.ndarray, cov: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -72,8 +78,5 @@ def joseph_update(
         cov_new,
     )
     if not ok:
-        raise EvteleError(
-            "innovation covariance H P H' + R is not positive definite; check the "
-            "measurement-noise covariance R (it must be positive definite)"
-        )
+        raise EvteleError(_NOT_PD)
     return mean_new, cov_new

@@ -7,12 +7,12 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from evtele._linalg import ekf_time_update, propagate_cov
-from evtele.errors import ConfigError
-from evtele.estimation.base import Estimator, joseph_update
+from evtele._linalg import ekf_time_update, joint_measurement_update, propagate_cov
+from evtele.errors import ConfigError, EvteleError
+from evtele.estimation.base import _NOT_PD, Estimator, joseph_update
 from evtele.estimation.belief import Gaussian
 from evtele.estimation.noise import NoiseSchedule, as_schedule
-from evtele.robot import Measurement, RobotModel
+from evtele.robot import JointPositionMeasurement, Measurement, RobotModel
 
 __all__ = ["ExtendedKalmanFilter"]
 
@@ -133,6 +133,39 @@ class ExtendedKalmanFilter(Estimator):
         cov_new = np.empty_like(cov)
         propagate_cov(Fx, np.ascontiguousarray(cov), np.ascontiguousarray(self.Q.cov(k)), cov_new)
         return x_next, cov_new
+
+    def update(self, belief: Gaussian, y: np.ndarray) -> Gaussian:
+        """Measurement update; with the paper's joint-position sensor, one compiled call
+        (:func:`~evtele._linalg.joint_measurement_update`: the innovation, the Joseph
+        update and the belief's symmetrisation, the numbers of :meth:`_update` and
+        ``Gaussian``), else :meth:`Estimator.update`."""
+        m, Rs = self.measurement, self.R
+        if (
+            type(m) is JointPositionMeasurement
+            and Rs is not None
+            and type(y) is np.ndarray
+            and y.dtype == np.float64
+            and y.shape == (m.ny,)
+        ):
+            R = Rs.cov(belief.k)
+            mean, cov = belief.mean, belief.cov
+            n = mean.shape[0]
+            if (
+                R.dtype == np.float64
+                and R.shape == (m.ny, m.ny)
+                and R.flags.c_contiguous
+                and cov.flags.c_contiguous
+                and mean.dtype == np.float64
+                and cov.dtype == np.float64
+                and n >= m.ny
+            ):
+                mean_new, cov_new, sym = np.empty(n), np.empty((n, n)), np.empty((n, n))
+                if not joint_measurement_update(mean, cov, y, m._H, R, mean_new, cov_new, sym):
+                    raise EvteleError(_NOT_PD)
+                # what Gaussian(mean_new, cov_new, k) stores: a copy of the mean, the
+                # symmetrised covariance (both fresh here)
+                return Gaussian.trusted(mean_new, sym, belief.k)
+        return super().update(belief, y)
 
     def _update(
         self, mean: np.ndarray, cov: np.ndarray, y: np.ndarray, k: int
