@@ -33,6 +33,8 @@ __all__ = [
     "forward_substitution",
     "joseph_update_kernel",
     "joint_measurement_update",
+    "equal_vectors",
+    "equal_beliefs",
     "kl_gaussian_kernel",
     "mahalanobis_sq_kernel",
     "propagate_cov",
@@ -224,6 +226,29 @@ def joint_measurement_update(mean, P, y, H, R, mean_out, P_out, sym_out) -> bool
     if not joseph_update_kernel(mean, P, innov, H, R, mean_out, P_out):
         return False
     symmetrize(P_out, sym_out)
+    return True
+
+
+@njit(cache=True)
+def equal_vectors(a, b) -> bool:
+    """``bool((a == b).all())`` for two vectors of one length (NaN unequal, -0.0 == 0.0),
+    stopping at the first difference."""
+    for i in range(a.shape[0]):
+        if not (a[i] == b[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def equal_beliefs(a, b, A, B) -> bool:
+    """:func:`equal_vectors` of two means ``a``, ``b``, then of two covariances ``A``,
+    ``B`` of one shape (one call)."""
+    if not equal_vectors(a, b):
+        return False
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            if not (A[i, j] == B[i, j]):
+                return False
     return True
 
 

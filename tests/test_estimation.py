@@ -321,3 +321,36 @@ def test_ekf_joint_sensor_update_is_the_generic_update_bit_for_bit(name, rng):
     for update in (ekf.update, lambda b, y: Estimator.update(ekf, b, y)):
         with pytest.raises(EvteleError, match="not positive definite"):
             update(Gaussian(np.zeros(nx), 1e-6 * np.eye(nx), 0), np.zeros(nq))
+
+
+def test_same_as_and_the_episodes_input_check_answer_as_numpy_equality():
+    """The compiled comparisons answer as ``==`` does: a NaN is unequal (even to
+    itself), -0.0 equals 0.0, any step, shape or entry differing makes them differ."""
+    from evtele.sim.episode import _same_input
+
+    mean, cov = np.arange(4.0), np.eye(4)
+    g = Gaussian(mean, cov, 3)
+    assert g.same_as(Gaussian(mean.copy(), cov.copy(), 3))
+    assert not g.same_as(Gaussian(mean, cov, 4))
+    assert not g.same_as(Gaussian(mean[:2], cov[:2, :2], 3))
+    for i in range(4):
+        m = mean.copy()
+        m[i] = np.nextafter(m[i], 9.0)
+        assert not g.same_as(Gaussian(m, cov, 3))
+        c = cov.copy()
+        c[i, 3 - i] = c[3 - i, i] = 1e-300
+        assert not g.same_as(Gaussian(mean, c, 3))
+    nan = Gaussian(np.array([0.0, np.nan]), np.eye(2), 0)
+    assert not nan.same_as(nan)
+    neg_zero = Gaussian(np.array([-0.0, 1.0]), np.eye(2))
+    assert neg_zero.same_as(Gaussian(np.array([0.0, 1.0]), np.eye(2)))
+    pairs = [
+        (np.array([0.1, 0.2]), np.array([0.1, 0.2])),
+        (np.array([np.nan, 0.2]), np.array([np.nan, 0.2])),
+        (np.array([-0.0, 0.2]), np.array([0.0, 0.2])),
+        (np.array([0.1, 0.2]), np.array([0.1, 0.3])),
+        (np.array([0.1, 0.2]), np.array([0.1, 0.2, 0.3])),
+        (np.array([1, 2]), np.array([1.0, 2.0])),
+    ]
+    for a, b in pairs:
+        assert _same_input(a, b) == np.array_equal(a, b)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evtele._linalg import symmetrize
+from evtele._linalg import equal_beliefs, symmetrize
 from evtele.errors import DimensionError
 
 __all__ = ["Gaussian"]
@@ -98,13 +98,12 @@ class Gaussian:
         return Gaussian(self.mean, self.cov, k)
 
     def same_as(self, other: Gaussian) -> bool:
-        """Bit-for-bit equality of mean, covariance and step."""
+        """Equality of mean, covariance and step (numpy's ``==``: a NaN is unequal)."""
         a, b = self.mean, other.mean
         A, B = self.cov, other.cov
-        return (
-            self.k == other.k
-            and a.shape == b.shape
-            and bool((a == b).all())
-            and A.shape == B.shape
-            and bool((A == B).all())
-        )
+        if not (self.k == other.k and a.shape == b.shape and A.shape == B.shape):
+            return False
+        if a.dtype == b.dtype == A.dtype == B.dtype == np.float64 and a.ndim == 1 and A.ndim == 2:
+            # compiled, stopping at the first difference: asked every step of an episode
+            return bool(equal_beliefs(a, b, A, B))
+        return bool((a == b).all()) and bool((A == B).all())

@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from evtele._linalg import equal_vectors
 from evtele.divergence import make_divergence
 from evtele.errors import EvteleError
 from evtele.estimation.belief import Gaussian
@@ -118,6 +119,20 @@ class EpisodeResult:
 def _readonly(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
+
+
+def _same_input(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)`` for the two nodes' predictor inputs (compiled for float64
+    vectors: asked every step)."""
+    if (
+        type(a) is np.ndarray
+        and type(b) is np.ndarray
+        and a.dtype == b.dtype == np.float64
+        and a.ndim == 1
+        and a.shape == b.shape
+    ):
+        return bool(equal_vectors(a, b))
+    return bool(np.array_equal(a, b))
 
 
 def _est_bytes(link: Link, msgs) -> int:
@@ -229,7 +244,7 @@ def run_closed_loop(setup: EpisodeSetup, on_step: StepCallback | None = None) ->
         A["in_flight_ctrl"][k] = op.policy_in_flight(k)
         u_pred = rn.input_for_predictor(k)
         same_pred = p_check_op.same_as(rn.p_check)
-        differ = not same_pred or not np.array_equal(ost.u_pred, u_pred)
+        differ = not same_pred or not _same_input(ost.u_pred, u_pred)
         A["predictors_differ"][k] = differ
         if (
             not sensed.gamma
