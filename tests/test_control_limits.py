@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from evtele.control import ILQGSettings, ILQGSolver, QuadraticCost, StageDerivatives
+from evtele.control import _kernels as kern
 from evtele.control.limits import (
     JointLimitPenalty,
     joint_limit_violation,
@@ -133,6 +134,8 @@ def test_the_compiled_inside_check_is_numpys_comparison(rng) -> None:
             assert pen._inside(xs, n) == numpy_inside(xs, n)
             answers.add(pen._inside(xs, n))
         assert pen._inside(np.asfortranarray(xs), 8) == numpy_inside(xs, 8)
+        for row in xs:  # the stage cost's check of one state
+            assert kern.vector_inside(row, lo, hi) == numpy_inside(row[None, :], 1)
     assert answers == {True, False}
     # where it skips, the totals and derivatives are the base cost's bit for bit
     base_cost, pen = _penalised()
