@@ -227,6 +227,9 @@ class RobotNode:
         action on ``x_hat_{k|k}`` instead (:mod:`evtele.control.safe`); the
         predictors keep the input the operator can compute, and the
         estimation trigger sends what the difference costs.
+
+        Under law (19) with the pending copy the known one, the array returned is
+        :meth:`input_for_predictor`'s of this step: do not write into it.
         """
         self.watchdog_reason = None
         if self.watchdog is not None and self.safe_action is not None:
