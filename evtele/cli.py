@@ -927,6 +927,35 @@ def _exit_now(code: int) -> NoReturn:
     os._exit(code & 0xFF)
 
 
+#: The exit status of a command whose standard output was closed under it, as a
+#: shell reports a process that SIGPIPE ended (128 + 13).
+EXIT_STDOUT_CLOSED = 141
+
+
+def _stdout_pipe_closed() -> bool:
+    """Whether standard output is a pipe or socket whose reader has gone."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poller.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _stdout_closed() -> NoReturn:
+    """Standard output went away (``evtele robots | head -1``): no traceback, as a
+    command line tool killed by SIGPIPE prints none. What the command wrote to its
+    files is complete; what it would still have printed goes nowhere."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush
+    except (OSError, ValueError):
+        pass
+    sys.exit(EXIT_STDOUT_CLOSED)
+
+
 def entry() -> NoReturn:
     """The ``evtele`` console script, ``python -m evtele`` and ``python -m evtele.cli``.
 
@@ -937,6 +966,10 @@ def entry() -> NoReturn:
     gc.disable()
     try:
         code, cmd = _dispatch(sys.argv[1:], _start_up_done)
+    except BrokenPipeError:
+        if not _stdout_pipe_closed():
+            raise  # another pipe (a socket, a child): reported as any error is
+        _stdout_closed()
     finally:
         gc.enable()
     if _fast_exit_ok(cmd):
