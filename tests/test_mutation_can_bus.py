@@ -1,0 +1,182 @@
+"""The CAN transport's settings as they show on the bus (docs/MUTATION.md, "can, second pass").
+
+Each test opens one transport on python-can's virtual bus, sends one short message or
+injects a few frames from a bus object of its own, and reads what the bus carried: the
+candump log, the transport's frame totals and its rejections. Short timeouts; no episode.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable
+
+import can
+import numpy as np
+import pytest
+
+from evtele.errors import TransportError
+from evtele.transport import create_transport, ids
+from evtele.transport.can import CanTransport
+from evtele.transport.segmentation import PAD_BYTE, IsoTpProfile
+from evtele.wire import Codec, EstimateMsg
+
+_LINE = re.compile(r"^\(\d+\.\d+\) (\S+) ([0-9A-F]{3,8})#(#[0-9A-F])?([0-9A-F]*) [RT]$")
+
+
+def _estimate(nx: int = 6, step: int = 0) -> EstimateMsg:
+    return EstimateMsg(step, np.arange(float(nx)), np.eye(nx))
+
+
+def _open(**kwargs: object) -> CanTransport:
+    link = create_transport("can", **kwargs)
+    assert isinstance(link, CanTransport)
+    return link
+
+
+def _frames(link: CanTransport, tmp_path) -> list[tuple[int, str | None, bytes]]:
+    """(identifier, FD flags or None, data) of every frame in the link's log so far."""
+    (path,) = link.write_artifacts(tmp_path)
+    out = []
+    for line in path.read_text().splitlines():
+        m = _LINE.match(line)
+        assert m is not None, line
+        assert m.group(1) == link.channel
+        out.append((int(m.group(2), 16), m.group(3), bytes.fromhex(m.group(4))))
+    return out
+
+
+def _inject(link: CanTransport, frames: list[tuple[int, bytes]], extended: bool = False) -> None:
+    bus = can.Bus(interface="virtual", channel=link.channel, ignore_config=True)
+    try:
+        for can_id, data in frames:
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
+    finally:
+        bus.shutdown()
+
+
+def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"stmin": -1}, "stmin must be 0..127"),
+        ({"stmin": 128}, "stmin must be 0..127"),
+        ({"isotp_timeout_s": 0.0}, "isotp_timeout_s must be positive"),
+        ({"isotp_timeout_s": -0.5}, "isotp_timeout_s must be positive"),
+        ({"interface": "pcan"}, "unknown CAN interface 'pcan'"),
+        ({"interface": "socketcan"}, "needs a channel"),
+        # a channel alone means socketcan; this one does not exist
+        ({"channel": "evtele-nonexist"}, "cannot open CAN interface 'socketcan'"),
+    ],
+)
+def test_bad_settings_are_refused(kwargs, match):
+    with pytest.raises(TransportError, match=match):
+        create_transport("can", **kwargs)
+
+
+def test_the_edge_settings_open_and_each_transport_has_its_own_channel():
+    with _open(stmin=0, isotp_timeout_s=0.001) as a, _open(stmin=127) as b:
+        assert a.interface == b.interface == "virtual"
+        for link in (a, b):
+            # a Linux interface name (at most 15 characters), so can-utils can replay the log
+            assert re.fullmatch(r"evtele-[0-9a-f]{8}", link.channel)
+        assert a.channel != b.channel
+
+
+def test_classic_frames_are_padded_and_flow_control_carries_blocksize_and_stmin(tmp_path):
+    with _open(stmin=1, blocksize=2) as link:
+        sent = link.endpoint("robot").send(_estimate())
+        link.sync(timeout_s=10)
+        assert link.endpoint("operator").receive() == [sent]
+        frames = _frames(link, tmp_path)
+        stats = link.stats()
+    est = [f for f in frames if f[0] in (ids.EST_DATA, ids.EST_FC)]
+    assert all(flags is None and len(data) == 8 for _, flags, data in frames)
+    data = [d for i, _, d in est if i == ids.EST_DATA]
+    fcs = [d for i, _, d in est if i == ids.EST_FC]
+    payload = Codec().encode(sent, link.endpoint("robot").last_sent.seq)  # type: ignore[union-attr]
+    assert data == IsoTpProfile(fd=False).segment(payload)  # the last frame padded with 0xCC
+    assert data[-1].endswith(bytes([PAD_BYTE]))
+    # one flow control per block of 2 consecutive frames: "continue, BS 2, STmin 1 ms"
+    assert fcs == [bytes([0x30, 2, 1]) + bytes([PAD_BYTE]) * 5] * -(-(len(data) - 1) // 2)
+    # the monitor's totals: every frame of the link, each 8 bytes long
+    timing = link.link_model.timing
+    n_est = sum(1 for i, _, _ in frames if ids.link_of_id(i) == "est")
+    assert stats["frames_est"] == n_est
+    assert stats["bus_time_est_s"] == pytest.approx(n_est * timing.frame_time_s(8), rel=1e-12)
+
+
+@pytest.mark.parametrize("brs", [True, False])
+def test_fd_frames_are_64_bytes_long_and_switch_bit_rate_as_set(brs, tmp_path):
+    with _open(fd=True, brs=brs) as link:
+        sent = link.endpoint("robot").send(_estimate(8))
+        link.sync(timeout_s=10)
+        assert link.endpoint("operator").receive() == [sent]
+        frames = _frames(link, tmp_path)
+        stats = link.stats()
+    flag = "#1" if brs else "#0"
+    assert {flags for _, flags, _ in frames} == {flag}  # data, flow control and the ack
+    data = [d for i, _, d in frames if i == ids.EST_DATA]
+    assert len(data[0]) == 64 and len(data) >= 2
+    assert any(i == ids.EST_ACK for i, _, _ in frames)
+    timing = link.link_model.timing
+    want = sum(
+        timing.frame_time_s(len(d), fd=True, brs=brs)
+        for i, _, d in frames
+        if ids.link_of_id(i) == "est"
+    )
+    assert stats["bus_time_est_s"] == pytest.approx(want, rel=1e-12)
+
+
+def test_frames_outside_both_links_are_counted_apart_and_rejected():
+    with _open() as link:
+        _inject(link, [(0x7FF, bytes(3)), (0x200, bytes(8))])
+        _inject(link, [(ids.EST_DATA, bytes(8))], extended=True)  # a protocol id, extended
+        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 3)
+        stats = link.stats()
+        timing = link.link_model.timing
+    assert stats["frames_other"] == 3
+    assert stats["frames_est"] == stats["frames_ctrl"] == 0
+    want = timing.frame_time_s(3, fd=False, brs=False) + 2 * timing.frame_time_s(8, fd=False)
+    assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
+    assert stats["rejected_by_reason"] == {"unknown_id": 3}
+
+
+def test_a_transfer_that_stops_is_abandoned_after_the_isotp_timeout():
+    first = IsoTpProfile().segment(Codec().encode(_estimate(), 1))[0]
+    with _open(isotp_timeout_s=0.05) as link:
+        _inject(link, [(ids.EST_DATA, first)])
+        assert _wait_for(lambda: link.rejections.by_reason().get("isotp_timeout", 0) == 1)
+        assert link.endpoint("operator").receive() == []
+
+
+def test_a_transfer_that_pauses_within_the_default_timeout_completes():
+    msg = _estimate()
+    frames = IsoTpProfile().segment(Codec().encode(msg, 1))
+    with _open() as link:  # the default N_Cr is 1 s
+        _inject(link, [(ids.EST_DATA, frames[0])])
+        time.sleep(0.05)
+        _inject(link, [(ids.EST_DATA, f) for f in frames[1:]])
+        got: list[object] = []
+        assert _wait_for(lambda: bool(got.extend(link.endpoint("operator").receive()) or got))
+        assert got == [msg]
+        # the real robot never sent it: its stack and ledger refuse the flow control and the ack
+        assert "isotp_timeout" not in link.rejections.by_reason()
+
+
+def test_wait_quiet_waits_for_a_quiet_bus_and_gives_up_at_its_timeout():
+    with _open() as link:
+        link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=10)
+        assert link.wait_quiet(quiet_s=0.01, timeout_s=10.0)
+        _inject(link, [(0x7FF, bytes(8))])
+        # the frame just seen is not 60 s old: it gives up after 0.05 s
+        assert link.wait_quiet(quiet_s=60.0, timeout_s=0.05) is False
