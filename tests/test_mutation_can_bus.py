@@ -19,7 +19,7 @@ from evtele.errors import TransportError
 from evtele.transport import create_transport, ids
 from evtele.transport.can import CanTransport
 from evtele.transport.segmentation import PAD_BYTE, IsoTpProfile
-from evtele.wire import Codec, EstimateMsg
+from evtele.wire import Codec, EstimateMsg, MsgType, ReceiptMsg, ReceiptStatus
 
 _LINE = re.compile(r"^\(\d+\.\d+\) (\S+) ([0-9A-F]{3,8})#(#[0-9A-F])?([0-9A-F]*) [RT]$")
 
@@ -180,3 +180,20 @@ def test_wait_quiet_waits_for_a_quiet_bus_and_gives_up_at_its_timeout():
         _inject(link, [(0x7FF, bytes(8))])
         # the frame just seen is not 60 s old: it gives up after 0.05 s
         assert link.wait_quiet(quiet_s=60.0, timeout_s=0.05) is False
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_receipts_go_both_ways_on_their_own_identifiers(fd, tmp_path):
+    with _open(fd=fd) as link:
+        robot, operator = link.endpoint("robot"), link.endpoint("operator")
+        est_rcpt = operator.send(ReceiptMsg(MsgType.ESTIMATE, 4, 5, ref=0x1234))
+        pol_rcpt = robot.send(ReceiptMsg(MsgType.POLICY, 10, 12, ReceiptStatus.LATE, ref=3))
+        link.sync(timeout_s=10)
+        # each side's receive thread takes receipts while nothing else arrives for it
+        assert robot.receive() == [est_rcpt]
+        assert operator.receive() == [pol_rcpt]
+        frames = _frames(link, tmp_path)
+        assert link.stats()["messages_receipt"] == 2
+    on = {i for i, _, _ in frames}
+    assert {ids.EST_RCPT, ids.CTRL_RCPT} <= on
+    assert not on & {ids.EST_DATA, ids.CTRL_DATA}
