@@ -197,3 +197,12 @@ def test_receipts_go_both_ways_on_their_own_identifiers(fd, tmp_path):
     on = {i for i, _, _ in frames}
     assert {ids.EST_RCPT, ids.CTRL_RCPT} <= on
     assert not on & {ids.EST_DATA, ids.CTRL_DATA}
+
+
+def test_send_returns_before_a_long_transfer_is_through():
+    # 17 consecutive frames 127 ms apart (the receiver's STmin): over 2 s on the bus
+    with _open(stmin=127) as link:
+        link.endpoint("robot").send(_estimate())
+        # the frames the bus has carried so far: far from the 18 of its data
+        assert link.stats()["frames_est"] < 18
+        assert link.endpoint("operator").receive() == []
