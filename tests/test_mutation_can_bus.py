@@ -206,3 +206,16 @@ def test_send_returns_before_a_long_transfer_is_through():
         # the frames the bus has carried so far: far from the 18 of its data
         assert link.stats()["frames_est"] < 18
         assert link.endpoint("operator").receive() == []
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_the_can_transports_defaults_are_the_memory_transports(fd):
+    # the same bus model, codec, acks and size limit whichever transport an episode picks
+    memory = create_transport("memory", fd=fd)
+    with _open(fd=fd) as link:
+        assert link.link_model.timing == memory.link_model.timing
+        assert link.link_model.blocksize == memory.link_model.blocksize == 0
+        assert link.max_message_bytes == memory.max_message_bytes
+        keys = ("float_format", "fd", "bitrate", "data_bitrate", "acks")
+        assert {k: link.stats()[k] for k in keys} == {k: memory.stats()[k] for k in keys}
+    memory.close()
