@@ -46,11 +46,19 @@ def _frames(link: CanTransport, tmp_path) -> list[tuple[int, str | None, bytes]]
     return out
 
 
-def _inject(link: CanTransport, frames: list[tuple[int, bytes]], extended: bool = False) -> None:
+def _inject(
+    link: CanTransport,
+    frames: list[tuple[int, bytes]],
+    extended: bool = False,
+    fd: bool = False,
+    brs: bool = False,
+) -> None:
     bus = can.Bus(interface="virtual", channel=link.channel, ignore_config=True)
     try:
         for can_id, data in frames:
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended))
+            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=extended)
+            msg.is_fd, msg.bitrate_switch = fd, brs
+            bus.send(msg)
     finally:
         bus.shutdown()
 
@@ -219,3 +227,19 @@ def test_the_can_transports_defaults_are_the_memory_transports(fd):
         keys = ("float_format", "fd", "bitrate", "data_bitrate", "acks")
         assert {k: link.stats()[k] for k in keys} == {k: memory.stats()[k] for k in keys}
     memory.close()
+
+
+def test_each_frame_on_an_fd_bus_costs_the_time_of_its_own_format():
+    # the same length as a classic frame, as an FD frame, and as one that switches bit rate
+    with _open(fd=True) as link:
+        _inject(link, [(0x7FF, bytes(8))])
+        _inject(link, [(0x7FF, bytes(8)), (0x7FF, bytes(12))], fd=True)
+        _inject(link, [(0x7FF, bytes(8)), (0x7FF, bytes(12))], fd=True, brs=True)
+        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 5)
+        stats = link.stats()
+        t = link.link_model.timing
+    want = t.frame_time_s(8, fd=False) + sum(
+        t.frame_time_s(n, fd=True, brs=brs) for n in (8, 12) for brs in (False, True)
+    )
+    assert stats["frames_other"] == 5
+    assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
