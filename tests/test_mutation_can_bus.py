@@ -119,6 +119,7 @@ def test_classic_frames_are_padded_and_flow_control_carries_blocksize_and_stmin(
     timing = link.link_model.timing
     n_est = sum(1 for i, _, _ in frames if ids.link_of_id(i) == "est")
     assert stats["frames_est"] == n_est
+    assert stats["rejected_by_reason"] == {}  # the ack included
     assert stats["bus_time_est_s"] == pytest.approx(n_est * timing.frame_time_s(8), rel=1e-12)
 
 
@@ -142,20 +143,22 @@ def test_fd_frames_are_64_bytes_long_and_switch_bit_rate_as_set(brs, tmp_path):
         if ids.link_of_id(i) == "est"
     )
     assert stats["bus_time_est_s"] == pytest.approx(want, rel=1e-12)
+    assert stats["rejected_by_reason"] == {}  # the ack included
 
 
 def test_frames_outside_both_links_are_counted_apart_and_rejected():
     with _open() as link:
         _inject(link, [(0x7FF, bytes(3)), (0x200, bytes(8))])
-        _inject(link, [(ids.EST_DATA, bytes(8))], extended=True)  # a protocol id, extended
-        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 3)
+        # protocol ids, extended: neither a transfer nor an ack to the robot
+        _inject(link, [(ids.EST_DATA, bytes(8)), (ids.EST_ACK, bytes(8))], extended=True)
+        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 4)
         stats = link.stats()
         timing = link.link_model.timing
-    assert stats["frames_other"] == 3
+    assert stats["frames_other"] == 4
     assert stats["frames_est"] == stats["frames_ctrl"] == 0
-    want = timing.frame_time_s(3, fd=False, brs=False) + 2 * timing.frame_time_s(8, fd=False)
+    want = timing.frame_time_s(3, fd=False, brs=False) + 3 * timing.frame_time_s(8, fd=False)
     assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
-    assert stats["rejected_by_reason"] == {"unknown_id": 3}
+    assert stats["rejected_by_reason"] == {"unknown_id": 4}
 
 
 def test_a_transfer_that_stops_is_abandoned_after_the_isotp_timeout():
