@@ -246,3 +246,10 @@ def test_each_frame_on_an_fd_bus_costs_the_time_of_its_own_format():
     )
     assert stats["frames_other"] == 5
     assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
+
+
+def test_wait_quiet_is_false_while_a_transfer_pauses_between_its_frames():
+    # 53 consecutive frames 127 ms apart: each gap is longer than quiet_s, but a stack sends
+    with _open(stmin=127) as link:
+        link.endpoint("robot").send(_estimate(12))
+        assert link.wait_quiet(quiet_s=0.03, timeout_s=0.2) is False
