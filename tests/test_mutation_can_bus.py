@@ -253,3 +253,17 @@ def test_wait_quiet_is_false_while_a_transfer_pauses_between_its_frames():
     with _open(stmin=127) as link:
         link.endpoint("robot").send(_estimate(12))
         assert link.wait_quiet(quiet_s=0.03, timeout_s=0.2) is False
+
+
+@pytest.mark.parametrize(
+    ("fd", "n", "longest"), [(False, 12, 8), (True, 72, 64)], ids=["classic", "fd"]
+)
+def test_an_overlong_frame_costs_the_time_of_the_longest_one(fd, n, longest):
+    # a faulty node's frame with more data than its format holds (the virtual bus carries it)
+    with _open(fd=fd) as link:
+        _inject(link, [(0x7FF, bytes(n))], fd=fd)
+        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 1)
+        stats = link.stats()
+        want = link.link_model.timing.frame_time_s(longest, fd=fd, brs=False)
+    assert stats["frames_other"] == 1
+    assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
