@@ -17,7 +17,7 @@ import pytest
 
 from evtele.errors import TransportError
 from evtele.transport import create_transport, ids
-from evtele.transport.can import CanTransport
+from evtele.transport.can import CanTransport, read_can_log
 from evtele.transport.segmentation import PAD_BYTE, IsoTpProfile
 from evtele.wire import Codec, EstimateMsg, MsgType, ReceiptMsg, ReceiptStatus
 
@@ -267,3 +267,11 @@ def test_an_overlong_frame_costs_the_time_of_the_longest_one(fd, n, longest):
         want = link.link_model.timing.frame_time_s(longest, fd=fd, brs=False)
     assert stats["frames_other"] == 1
     assert stats["bus_time_other_s"] == pytest.approx(want, rel=1e-12)
+
+
+def test_the_log_can_still_be_written_out_after_the_transport_is_closed(tmp_path):
+    with _open() as link:
+        sent = link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=10)
+    (path,) = link.write_artifacts(tmp_path)
+    assert read_can_log(path) == [sent]
