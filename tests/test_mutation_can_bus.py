@@ -275,3 +275,12 @@ def test_the_log_can_still_be_written_out_after_the_transport_is_closed(tmp_path
         link.sync(timeout_s=10)
     (path,) = link.write_artifacts(tmp_path)
     assert read_can_log(path) == [sent]
+
+
+def test_a_live_log_is_written_under_folders_that_do_not_exist_yet(tmp_path):
+    live = tmp_path / "a" / "b" / "can.log"
+    with _open(log_path=live) as link:
+        sent = link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=10)
+        assert link.write_artifacts(live.parent) == [live]
+    assert read_can_log(live) == [sent]
