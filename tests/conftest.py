@@ -168,6 +168,7 @@ _CAN_BUS_FILES = (
     "tests/test_transport_can.py",
     "tests/test_link_can.py",
     "tests/test_mutation_can.py",
+    "tests/test_mutation_can_bus.py",
 )
 _EPISODE_FILES = ("tests/test_link.py", "tests/test_episode.py", "tests/test_linear_nodes.py")
 _BELOW_THE_EPISODE = ("evtele.wire", "evtele.triggers", "evtele.divergence")
