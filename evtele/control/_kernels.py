@@ -598,13 +598,10 @@ def _free_solve(H, clamped, rhs, out, Hf, Lf, col):  # pragma: no cover - compil
 
 
 @njit(cache=True)
-def box_polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs):  # pragma: no cover - compiled
-    """Active-set refinement of a box-QP point ``y``; returns ``(kkt, polished)``.
-
-    Marks the clamped set of ``y``, puts those entries exactly on their bound,
-    solves the free block exactly and keeps the result if it is feasible and
-    its KKT residual is not worse. ``y`` and ``clamped`` are updated in place.
-    """
+def _polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs, kkt_tol):  # pragma: no cover
+    """The refinement of :func:`box_polish` and :func:`box_settle`: the exact solve
+    of ``y``'s clamped set is kept if it is feasible and its KKT residual is within
+    ``kkt_tol`` or not worse than ``y``'s."""
     n = y.shape[0]
     _mark_clamped(H, g, lo, hi, y, clamped)
     k0 = _kkt(H, g, lo, hi, y)
@@ -625,12 +622,23 @@ def box_polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs):  # pragma: no co
         if yp[i] < lo[i] or yp[i] > hi[i]:
             return k0, False
     k1 = _kkt(H, g, lo, hi, yp)
-    if k1 <= k0:
+    if k1 <= kkt_tol or k1 <= k0:
         for i in range(n):
             y[i] = yp[i]
         _mark_clamped(H, g, lo, hi, y, clamped)
         return k1, True
     return k0, False
+
+
+@njit(cache=True)
+def box_polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs):  # pragma: no cover - compiled
+    """Active-set refinement of a box-QP point ``y``; returns ``(kkt, polished)``.
+
+    Marks the clamped set of ``y``, puts those entries exactly on their bound,
+    solves the free block exactly and keeps the result if it is feasible and
+    its KKT residual is not worse. ``y`` and ``clamped`` are updated in place.
+    """
+    return _polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs, -np.inf)
 
 
 @njit(cache=True)
@@ -712,29 +720,4 @@ def box_settle(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs, kkt_tol):  # prag
     alone (marked with a margin of 1e-9, against differences of a few ulps).
     Otherwise as :func:`box_polish`. Returns ``(kkt, polished)``.
     """
-    n = y.shape[0]
-    _mark_clamped(H, g, lo, hi, y, clamped)
-    k0 = _kkt(H, g, lo, hi, y)
-    for i in range(n):
-        if clamped[i]:
-            yp[i] = lo[i] if y[i] - lo[i] < hi[i] - y[i] else hi[i]
-        else:
-            yp[i] = 0.0
-    for i in range(n):
-        s = -g[i]
-        for j in range(n):
-            if clamped[j]:
-                s -= H[i, j] * yp[j]
-        rhs[i] = s
-    if not _free_solve(H, clamped, rhs, yp, Hf, Lf, col):
-        return k0, False
-    for i in range(n):
-        if yp[i] < lo[i] or yp[i] > hi[i]:
-            return k0, False
-    k1 = _kkt(H, g, lo, hi, yp)
-    if k1 <= kkt_tol or k1 <= k0:
-        for i in range(n):
-            y[i] = yp[i]
-        _mark_clamped(H, g, lo, hi, y, clamped)
-        return k1, True
-    return k0, False
+    return _polish(H, g, lo, hi, y, clamped, yp, Hf, Lf, col, rhs, kkt_tol)
