@@ -1,6 +1,6 @@
 """Run mutmut (``--run``) and report, per module, how many mutants it killed and which survived.
 
-``make mutation`` calls ``python tools/mutation_report.py --run --jobs 2``. Without
+``make mutation`` calls ``python tools/mutation_report.py --run --jobs N`` (4 per core). Without
 ``--run`` it only reports on the results in ``mutants/`` (mutmut's own folder).
 Configuration: ``[tool.mutmut]`` in pyproject.toml; the survivors are discussed in
 docs/MUTATION.md. A survivor is a mutant that the test selection did not notice; a
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import resource
 import subprocess
@@ -120,7 +121,12 @@ def main() -> int:
     global MUTANTS
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="run mutmut first (default: off)")
-    ap.add_argument("--jobs", type=int, default=2, help="mutmut workers (default: 2)")
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=2 * (os.cpu_count() or 1),
+        help="mutmut workers (default: 2 per core)",
+    )
     ap.add_argument(
         "--mutants",
         type=Path,
