@@ -124,8 +124,8 @@ def main() -> int:
     ap.add_argument(
         "--jobs",
         type=int,
-        default=2 * (os.cpu_count() or 1),
-        help="mutmut workers (default: 2 per core)",
+        default=4 * (os.cpu_count() or 1),
+        help="mutmut workers (default: 4 per core)",
     )
     ap.add_argument(
         "--mutants",
