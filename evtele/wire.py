@@ -534,7 +534,9 @@ class Codec:
         """``(bytes of msg written with encoding, a function returning preview(msg, encoding))``:
         the body is encoded now, decoded only if the function is called."""
         if encoding.wire_id == 0:
-            size = self.encoded_size(PolicyMsg(msg.k0, msg.F, msg.r, msg.origin))
+            size = policy_size(
+                msg.nx, msg.nu, msg.horizon, self.float_format, msg.origin is not None
+            )
             return size, lambda: self.preview(msg, encoding)
         body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
         head = _POLICY_HEADER_SIZE if msg.origin is None else _SEGMENT_HEADER_SIZE
@@ -593,9 +595,8 @@ class Codec:
         except ValueError:
             raise WireFormatError(f"unknown message type {data[1]:#04x}", reason="type") from None
         if msg_type in (MsgType.ACK_ESTIMATE, MsgType.ACK_POLICY):
-            if n != ACK_SIZE:
-                reason = "oversized" if n > ACK_SIZE else "truncated"
-                raise WireFormatError(f"an ack is {ACK_SIZE} bytes, got {n}", reason=reason)
+            if n > ACK_SIZE:  # n < ACK_SIZE is refused above
+                raise WireFormatError(f"an ack is {ACK_SIZE} bytes, got {n}", reason="oversized")
             _, _, seq = _ACK_HEAD.unpack_from(data)
             ack = AckMsg(MsgType(int(msg_type) & 0x7F), seq)
             return Packet(ack, msg_type, seq, None, n)
@@ -656,9 +657,8 @@ class Codec:
             (origin,) = _U32.unpack_from(data, _POLICY_HEADER_SIZE)
             offset = _SEGMENT_HEADER_SIZE
         count = (n - offset - CRC_SIZE) // _WIDTH[fmt]
-        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset).astype(
-            np.float64
-        )
+        # float32 values are widened (exactly) to float64 by the messages, which copy them
+        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset)
         if not np.isfinite(values).all():
             raise WireFormatError(
                 f"{msg_type.name} holds NaN or infinite values", reason="non_finite"

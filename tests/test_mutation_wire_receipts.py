@@ -86,9 +86,10 @@ def test_a_receipt_at_the_limits_is_taken_with_its_enums():
 
 
 @pytest.mark.parametrize("origin", [None, 7])
-@pytest.mark.parametrize("name", ["full", "knots16", "knots8z"])
-def test_sized_preview_announces_the_bytes_encode_writes(rng, origin, name):
-    codec = Codec()
+@pytest.mark.parametrize("name", ["full", "knots32", "knots16", "knots8z"])
+@pytest.mark.parametrize("fmt", ["float32", "float64"])
+def test_sized_preview_announces_the_bytes_encode_writes(rng, origin, name, fmt):
+    codec = Codec(fmt)
     M = 12
     F, r = rng.standard_normal((M, 2, 4)), rng.standard_normal((M, 2))
     x_ref = rng.standard_normal((M, 4))

@@ -1,0 +1,98 @@
+"""The wire's limits and what its refusals say: a compact POLICY of 2^20 steps, the most the
+protocol allows (interfaces/PROTOCOL.md section 19.1), both ways; the body a sized preview
+encoded, handed on instead of encoded again; a refused message naming the value it refuses.
+
+Written against the survivors of ``make mutation`` in ``evtele/wire.py`` (docs/MUTATION.md):
+each check is a direct call (no transport, no episode).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from evtele.policy_codec import make_encoding
+from evtele.wire import MAX_COMPACT_HORIZON, Codec, PolicyMsg, WireFormatError
+
+_MAX_GAP = 0xFFFF  # knot gaps travel as u16 (section 19.2)
+
+
+def _sealed(data: bytes) -> bytes:
+    """``data`` with its CRC-32 trailer (section 7)."""
+    return data + struct.pack("<I", zlib.crc32(data))
+
+
+def _knots32_policy(M: int, seq: int = 7, k0: int = 5) -> tuple[bytes, int]:
+    """``(bytes, N)``: a knots32 POLICY (wire id 1) of ``M`` steps, nx = nu = 1, written by
+    hand from sections 19.1 and 19.2: N knots as evenly spread as u16 gaps allow; the
+    gain's knot values 0, 1, .., N-1, the nominal input 1, the nominal state 0 (so r = 1)."""
+    N = 1 + max(1, -(-(M - 1) // _MAX_GAP))
+    gaps = [(M - 1) // (N - 1)] * (N - 1)
+    gaps[-1] += M - 1 - sum(gaps)
+    values = np.concatenate([np.arange(N), np.ones(N), np.zeros(N)]).astype("<f4")
+    body = struct.pack(f"<I{N - 1}H", N, *gaps) + values.tobytes()
+    head = struct.pack("<BBHBBBBII", 2, 0x02, seq, 0, 1, 1, 0x01, k0, M)
+    return _sealed(head + body), N
+
+
+def test_a_compact_policy_of_the_longest_horizon_goes_both_ways():
+    data, N = _knots32_policy(MAX_COMPACT_HORIZON)
+    codec = Codec()
+    got = codec.unpack(data).msg
+    assert isinstance(got, PolicyMsg)
+    assert (got.horizon, got.k0, got.encoding) == (MAX_COMPACT_HORIZON, 5, "knots32")
+    assert got.F[0, 0, 0] == 0.0 and got.F[-1, 0, 0] == N - 1  # the first and last knots
+    assert np.all(got.r == 1.0)
+    assert codec.encode(got, 7) == data  # its kept body, the same bytes
+
+
+def test_a_compact_policy_beyond_the_longest_horizon_is_refused_both_ways():
+    M = MAX_COMPACT_HORIZON + 1
+    data, _ = _knots32_policy(M)
+    with pytest.raises(WireFormatError) as err:
+        Codec().decode(data)
+    assert err.value.reason == "dims" and f"M={M}" in str(err.value)
+    F, r = np.zeros((M, 1, 1)), np.zeros((M, 1))
+    for msg in (  # a fresh encoding, and a body kept from elsewhere
+        PolicyMsg(0, F, r, encoding="knots16"),
+        PolicyMsg(0, F, r, encoding="knots32", body=data[16:-4]),
+    ):
+        with pytest.raises(WireFormatError) as err:
+            Codec().encode(msg, 0)
+        assert err.value.reason == "dims"
+        assert str(MAX_COMPACT_HORIZON) in str(err.value)  # the limit, in the message
+
+
+class _Counted:
+    """A policy encoding that counts the bodies it writes (``Codec.preview`` and
+    ``Codec.sized_preview`` use ``wire_id`` and ``encode_body``)."""
+
+    def __init__(self, name: str) -> None:
+        self.inner = make_encoding(name)
+        self.wire_id = self.inner.wire_id
+        self.bodies = 0
+
+    def encode_body(self, F, r, x_ref, float_format):
+        self.bodies += 1
+        return self.inner.encode_body(F, r, x_ref, float_format)
+
+
+@pytest.mark.parametrize("origin", [None, 4])
+def test_a_sized_preview_encodes_the_body_once(origin):
+    """The size is known after one encoding; the preview built later decodes that body,
+    it does not write it again (``auto`` sizes several candidates and decodes one)."""
+    rng = np.random.default_rng(3)
+    M = 9
+    F, r, x_ref = rng.normal(size=(M, 2, 3)), rng.normal(size=(M, 2)), rng.normal(size=(M, 3))
+    msg = PolicyMsg(2, F, r, origin, x_ref=x_ref)
+    codec = Codec()
+    enc = _Counted("knots16z")
+    size, make = codec.sized_preview(msg, enc)
+    assert enc.bodies == 1
+    sent = make()
+    assert enc.bodies == 1
+    assert size == len(codec.encode(sent, 1))
+    assert sent == codec.preview(msg, make_encoding("knots16z"))
