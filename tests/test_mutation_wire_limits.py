@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from evtele.policy_codec import make_encoding
-from evtele.wire import MAX_COMPACT_HORIZON, Codec, PolicyMsg, WireFormatError
+from evtele.wire import MAX_COMPACT_HORIZON, Codec, EstimateMsg, PolicyMsg, WireFormatError
 
 _MAX_GAP = 0xFFFF  # knot gaps travel as u16 (section 19.2)
 
@@ -96,3 +96,54 @@ def test_a_sized_preview_encodes_the_body_once(origin):
     assert enc.bodies == 1
     assert size == len(codec.encode(sent, 1))
     assert sent == codec.preview(msg, make_encoding("knots16z"))
+
+
+def _signalling_nan() -> float:
+    """A binary64 signalling NaN (quiet bit clear): the one NaN whose cast to float32 raises
+    IEEE 754's invalid flag."""
+    return float(np.frombuffer(struct.pack("<Q", 0x7FF0_0000_0000_0001), "<f8")[0])
+
+
+@pytest.mark.parametrize("value", [1e39, -1e300, "snan"])
+def test_a_value_float32_cannot_hold_is_refused_without_a_numpy_warning(value):
+    """The codec refuses it with its own error (``non_finite``); numpy's overflow or
+    invalid-value warning of the cast does not leak to the caller (a node counts the
+    refusal and goes on, its log stays clean)."""
+    import warnings
+
+    v = _signalling_nan() if value == "snan" else value
+    msg = EstimateMsg(0, np.array([1.0, v]), np.eye(2))
+    if value == "snan":
+        assert np.isnan(msg.mean[1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(WireFormatError) as err:
+            Codec("float32").encode(msg, 0)
+    assert err.value.reason == "non_finite"
+
+
+@pytest.mark.parametrize("nx", [1, 3])
+def test_the_first_estimate_of_its_size_goes_both_ways(monkeypatch, nx):
+    """What a fresh process does with the first estimate of a size (the codec keeps the
+    upper-triangle indices of each size it has seen): the bytes section 4 gives (the mean,
+    then the covariance's upper triangle row by row), decoded to the mirrored matrix, and
+    the same again once the size is known."""
+    from evtele import wire
+
+    monkeypatch.setattr(wire, "_TRIU", {})  # nothing seen yet, as in a fresh process
+    rng = np.random.default_rng(nx)
+    mean, cov = rng.normal(size=nx), rng.normal(size=(nx, nx))
+    msg = EstimateMsg(4, mean, cov)
+    upper = [cov[i, j] for i in range(nx) for j in range(i, nx)]
+    body = np.array([*mean, *upper], "<f8").tobytes()
+    head = struct.pack("<BBHBBBBI", 2, 0x01, 9, 0x01, nx, 0, 0, 4)
+    codec = Codec("float64")
+    for _ in range(2):  # the first of its size, then a known size
+        data = codec.encode(msg, 9)
+        assert data == _sealed(head + body)
+        got = codec.decode(data)
+        np.testing.assert_array_equal(got.mean, mean)
+        np.testing.assert_array_equal(got.cov, np.triu(cov) + np.triu(cov, 1).T)
+    monkeypatch.setattr(wire, "_TRIU", {})
+    got = codec.decode(data)  # a size first seen by the decoder
+    np.testing.assert_array_equal(got.cov, np.triu(cov) + np.triu(cov, 1).T)
