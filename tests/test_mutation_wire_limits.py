@@ -147,3 +147,80 @@ def test_the_first_estimate_of_its_size_goes_both_ways(monkeypatch, nx):
     monkeypatch.setattr(wire, "_TRIU", {})
     got = codec.decode(data)  # a size first seen by the decoder
     np.testing.assert_array_equal(got.cov, np.triu(cov) + np.triu(cov, 1).T)
+
+
+# ------------------------------------------- a refusal names what it refuses
+def _cut(data: bytes, n: int) -> bytes:
+    """The first ``n - 4`` bytes of ``data``, sealed: a message of ``n`` bytes."""
+    return _sealed(data[: n - 4])
+
+
+def _patched(data: bytes, at: int, value: bytes) -> bytes:
+    """``data`` with ``value`` written at byte ``at``, sealed again."""
+    body = data[:-4]
+    return _sealed(body[:at] + value + body[at + len(value) :])
+
+
+def _refusals() -> list[tuple[str, bytes, str, list[str]]]:
+    from evtele.wire import AckMsg, MsgType, ReceiptMsg, ReceiptStatus
+
+    codec = Codec()
+    est = codec.encode(EstimateMsg(2, np.zeros(1), np.eye(1)), 5)  # 24 bytes
+    pol = codec.encode(PolicyMsg(0, np.zeros((1, 1, 1)), np.zeros((1, 1))), 6)  # 28
+    seg = codec.encode(PolicyMsg(0, np.zeros((1, 1, 1)), np.zeros((1, 1)), 4), 6)  # 32
+    ack = codec.encode(AckMsg(MsgType.ESTIMATE, 9))
+    rc = codec.encode(ReceiptMsg(MsgType.POLICY, 10, 10, ReceiptStatus.ADOPTED, 3), 7)
+    rng = np.random.default_rng(5)
+    plain = PolicyMsg(0, rng.normal(size=(6, 1, 2)), rng.normal(size=(6, 1)))
+    cpt = codec.encode(codec.preview(plain, make_encoding("knots16")), 1)
+    (crc_sent,) = struct.unpack("<I", est[-4:])
+    bad_crc = est[:-4] + struct.pack("<I", crc_sent ^ 1)
+    nan = np.array([np.nan], "<f4").tobytes()
+    return [
+        ("5 bytes", b"\x02\x01\x00\x00\x00", "truncated", ["5"]),
+        ("version", _patched(est, 0, b"\x03"), "version", ["3"]),
+        ("crc", bad_crc, "crc", [f"{crc_sent ^ 1:#010x}"]),
+        ("ack of 9", _sealed(ack[:-4] + b"\0"), "oversized", ["9"]),
+        ("receipt of 23", _cut(rc, 23), "truncated", ["23"]),
+        ("receipt of 25", _sealed(rc[:-4] + b"\0"), "oversized", ["25"]),
+        ("receipt byte 5", _patched(rc, 5, b"\x01"), "reserved", ["5"]),
+        ("receipt status", _patched(rc, 4, b"\x09"), "type", ["9"]),
+        # shorter than the header: refused before the header is read
+        ("estimate of 10", _cut(est, 10), "truncated", ["10", "ESTIMATE"]),
+        ("policy of 14", _cut(pol, 14), "truncated", ["14", "POLICY"]),
+        ("policy of 17", _cut(pol, 17), "truncated", ["17", "header"]),  # no whole horizon
+        ("segment of 21", _cut(seg, 21), "truncated", ["21", "segment", "header"]),
+        # a whole header: the size its dimensions need
+        ("estimate of 16", _cut(est, 16), "truncated", ["16", "24"]),
+        ("segment of 24", _cut(seg, 24), "truncated", ["24", "32"]),
+        ("estimate of 28", _sealed(est[:-4] + bytes(4)), "oversized", ["28", "24"]),
+        ("flags", _patched(est, 4, b"\x04"), "reserved", ["0x04"]),
+        ("nx", _patched(est, 5, b"\x00"), "dims", ["nx"]),
+        ("nu of an estimate", _patched(est, 6, b"\x03"), "dims", ["nu", "3"]),
+        ("nu of a policy", _patched(pol, 6, b"\x00"), "dims", ["nu=0"]),
+        ("M", _patched(pol, 12, bytes(4)), "dims", ["M=0"]),
+        ("NaN estimate", _patched(est, 12, nan), "non_finite", ["ESTIMATE"]),
+        ("NaN policy", _patched(pol, 16, nan), "non_finite", ["POLICY"]),
+        ("compact flags", _patched(cpt, 4, b"\x01"), "reserved", ["0x01"]),
+        ("compact segment of 21", _cut(_patched(cpt, 4, b"\x02"), 21), "truncated", ["21"]),
+        ("compact M", _patched(cpt, 12, bytes(4)), "dims", ["M=0"]),
+        ("compact nx", _patched(cpt, 5, b"\x00"), "dims", ["nx=0"]),
+    ]
+
+
+_NAMES = [case[0] for case in _refusals()]
+
+
+@pytest.mark.parametrize("case", range(len(_NAMES)), ids=_NAMES)
+def test_a_refused_message_names_what_is_wrong(case):
+    """Each refusal's reason, and its message names the value refused (as a word): the
+    byte count, the version, the CRC sent, the flags, the dimension; a whole header
+    too short for its dimensions, the bytes those need."""
+    import re
+
+    name, data, reason, words = _refusals()[case]
+    with pytest.raises(WireFormatError) as err:
+        Codec().decode(data)
+    assert err.value.reason == reason, name
+    for word in words:
+        assert re.search(rf"(?<!\w){re.escape(word)}(?!\w)", str(err.value)), str(err.value)
