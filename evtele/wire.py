@@ -624,7 +624,7 @@ class Codec:
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
         if msg_type == MsgType.POLICY and reserved:  # byte 7 of a POLICY: its encoding id
             return self._unpack_compact(data, seq, flags, nx, nu, reserved, step)
-        allowed = _FLAG_FLOAT64 | (_FLAG_SEGMENT if msg_type == MsgType.POLICY else 0)
+        allowed = (_FLAG_FLOAT64 | _FLAG_SEGMENT) if msg_type == MsgType.POLICY else _FLAG_FLOAT64
         segment = bool(flags & _FLAG_SEGMENT) and msg_type == MsgType.POLICY
         if segment and n < _SEGMENT_HEADER_SIZE + CRC_SIZE:
             raise WireFormatError(f"{n} bytes is shorter than a segment header", reason="truncated")
