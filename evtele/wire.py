@@ -164,6 +164,12 @@ def _check_dim(n: int, name: str) -> None:
         raise DimensionError(f"{name}={n} is outside 1..{_MAX_DIM} (it travels as one byte)")
 
 
+def _wrong_size(what: str, expected: int, n: int) -> WireFormatError:
+    """The refusal of ``n`` bytes (not ``expected``) as ``what``."""
+    reason = "oversized" if n > expected else "truncated"
+    return WireFormatError(f"{what} is {expected} bytes, got {n}", reason=reason)
+
+
 def _arrays_equal(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and bool(np.array_equal(a, b))
 
@@ -595,15 +601,14 @@ class Codec:
         except ValueError:
             raise WireFormatError(f"unknown message type {data[1]:#04x}", reason="type") from None
         if msg_type in (MsgType.ACK_ESTIMATE, MsgType.ACK_POLICY):
-            if n > ACK_SIZE:  # n < ACK_SIZE is refused above
-                raise WireFormatError(f"an ack is {ACK_SIZE} bytes, got {n}", reason="oversized")
+            if n != ACK_SIZE:
+                raise _wrong_size("an ack", ACK_SIZE, n)
             _, _, seq = _ACK_HEAD.unpack_from(data)
             ack = AckMsg(MsgType(int(msg_type) & 0x7F), seq)
             return Packet(ack, msg_type, seq, None, n)
         if msg_type in (MsgType.RECEIPT_ESTIMATE, MsgType.RECEIPT_POLICY):
             if n != RECEIPT_SIZE:
-                reason = "oversized" if n > RECEIPT_SIZE else "truncated"
-                raise WireFormatError(f"a receipt is {RECEIPT_SIZE} bytes, got {n}", reason=reason)
+                raise _wrong_size("a receipt", RECEIPT_SIZE, n)
             if data[5]:
                 raise WireFormatError("reserved receipt byte 5 is not zero", reason="reserved")
             _, _, seq, status, cover, step, at, ref = _RECEIPT.unpack_from(data)
@@ -647,10 +652,7 @@ class Codec:
                 )
             expected = policy_size(nx, nu, M, fmt, segment)
         if n != expected:
-            reason = "oversized" if n > expected else "truncated"
-            raise WireFormatError(
-                f"{msg_type.name} of these dimensions is {expected} bytes, got {n}", reason=reason
-            )
+            raise _wrong_size(f"{msg_type.name} of these dimensions", expected, n)
         offset = HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE
         origin = None
         if segment:

@@ -180,9 +180,9 @@ def _refusals() -> list[tuple[str, bytes, str, list[str]]]:
         ("5 bytes", b"\x02\x01\x00\x00\x00", "truncated", ["5"]),
         ("version", _patched(est, 0, b"\x03"), "version", ["3"]),
         ("crc", bad_crc, "crc", [f"{crc_sent ^ 1:#010x}"]),
-        ("ack of 9", _sealed(ack[:-4] + b"\0"), "oversized", ["9"]),
-        ("receipt of 23", _cut(rc, 23), "truncated", ["23"]),
-        ("receipt of 25", _sealed(rc[:-4] + b"\0"), "oversized", ["25"]),
+        ("ack of 9", _sealed(ack[:-4] + b"\0"), "oversized", ["ack", "9"]),
+        ("receipt of 23", _cut(rc, 23), "truncated", ["receipt", "23"]),
+        ("receipt of 25", _sealed(rc[:-4] + b"\0"), "oversized", ["receipt", "25"]),
         ("receipt byte 5", _patched(rc, 5, b"\x01"), "reserved", ["5"]),
         ("receipt status", _patched(rc, 4, b"\x09"), "type", ["9"]),
         # shorter than the header: refused before the header is read
@@ -191,8 +191,8 @@ def _refusals() -> list[tuple[str, bytes, str, list[str]]]:
         ("policy of 17", _cut(pol, 17), "truncated", ["17", "header"]),  # no whole horizon
         ("segment of 21", _cut(seg, 21), "truncated", ["21", "segment", "header"]),
         # a whole header: the size its dimensions need
-        ("estimate of 16", _cut(est, 16), "truncated", ["16", "24"]),
-        ("segment of 24", _cut(seg, 24), "truncated", ["24", "32"]),
+        ("estimate of 16", _cut(est, 16), "truncated", ["ESTIMATE", "16", "24"]),
+        ("segment of 24", _cut(seg, 24), "truncated", ["POLICY", "24", "32"]),
         ("estimate of 28", _sealed(est[:-4] + bytes(4)), "oversized", ["28", "24"]),
         ("flags", _patched(est, 4, b"\x04"), "reserved", ["0x04"]),
         ("nx", _patched(est, 5, b"\x00"), "dims", ["nx"]),
