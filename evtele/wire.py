@@ -143,7 +143,7 @@ def crc32(data: bytes | bytearray | memoryview) -> int:
 
 def _frozen_array(values: npt.ArrayLike, name: str) -> np.ndarray:
     try:
-        arr = np.array(values, dtype=np.float64, copy=True)
+        arr = np.array(values, dtype=np.float64)  # a copy (np.array copies by default)
     except (TypeError, ValueError) as err:
         raise DimensionError(f"{name} must be an array of real numbers") from err
     arr.setflags(write=False)

@@ -183,7 +183,7 @@ def _refusals() -> list[tuple[str, bytes, str, list[str]]]:
         ("ack of 9", _sealed(ack[:-4] + b"\0"), "oversized", ["ack", "9"]),
         ("receipt of 23", _cut(rc, 23), "truncated", ["receipt", "23"]),
         ("receipt of 25", _sealed(rc[:-4] + b"\0"), "oversized", ["receipt", "25"]),
-        ("receipt byte 5", _patched(rc, 5, b"\x01"), "reserved", ["5"]),
+        ("receipt byte 5", _patched(rc, 5, b"\x01"), "reserved", ["receipt", "5"]),
         ("receipt status", _patched(rc, 4, b"\x09"), "type", ["9"]),
         # shorter than the header: refused before the header is read
         ("estimate of 10", _cut(est, 10), "truncated", ["10", "ESTIMATE"]),
