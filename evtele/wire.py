@@ -143,7 +143,7 @@ def crc32(data: bytes | bytearray | memoryview) -> int:
 
 def _frozen_array(values: npt.ArrayLike, name: str) -> np.ndarray:
     try:
-        arr = np.array(values, dtype=np.float64, copy=True)
+        arr = np.array(values, dtype=np.float64)  # a copy (np.array copies by default)
     except (TypeError, ValueError) as err:
         raise DimensionError(f"{name} must be an array of real numbers") from err
     arr.setflags(write=False)
@@ -162,6 +162,12 @@ def _check_uint(value: int, name: str, limit: int) -> int:
 def _check_dim(n: int, name: str) -> None:
     if not 1 <= n <= _MAX_DIM:
         raise DimensionError(f"{name}={n} is outside 1..{_MAX_DIM} (it travels as one byte)")
+
+
+def _wrong_size(what: str, expected: int, n: int) -> WireFormatError:
+    """The refusal of ``n`` bytes (not ``expected``) as ``what``."""
+    reason = "oversized" if n > expected else "truncated"
+    return WireFormatError(f"{what} is {expected} bytes, got {n}", reason=reason)
 
 
 def _arrays_equal(a: np.ndarray, b: np.ndarray) -> bool:
@@ -534,7 +540,9 @@ class Codec:
         """``(bytes of msg written with encoding, a function returning preview(msg, encoding))``:
         the body is encoded now, decoded only if the function is called."""
         if encoding.wire_id == 0:
-            size = self.encoded_size(PolicyMsg(msg.k0, msg.F, msg.r, msg.origin))
+            size = policy_size(
+                msg.nx, msg.nu, msg.horizon, self.float_format, msg.origin is not None
+            )
             return size, lambda: self.preview(msg, encoding)
         body = encoding.encode_body(msg.F, msg.r, msg.x_ref, self.float_format)
         head = _POLICY_HEADER_SIZE if msg.origin is None else _SEGMENT_HEADER_SIZE
@@ -594,15 +602,13 @@ class Codec:
             raise WireFormatError(f"unknown message type {data[1]:#04x}", reason="type") from None
         if msg_type in (MsgType.ACK_ESTIMATE, MsgType.ACK_POLICY):
             if n != ACK_SIZE:
-                reason = "oversized" if n > ACK_SIZE else "truncated"
-                raise WireFormatError(f"an ack is {ACK_SIZE} bytes, got {n}", reason=reason)
+                raise _wrong_size("an ack", ACK_SIZE, n)
             _, _, seq = _ACK_HEAD.unpack_from(data)
             ack = AckMsg(MsgType(int(msg_type) & 0x7F), seq)
             return Packet(ack, msg_type, seq, None, n)
         if msg_type in (MsgType.RECEIPT_ESTIMATE, MsgType.RECEIPT_POLICY):
             if n != RECEIPT_SIZE:
-                reason = "oversized" if n > RECEIPT_SIZE else "truncated"
-                raise WireFormatError(f"a receipt is {RECEIPT_SIZE} bytes, got {n}", reason=reason)
+                raise _wrong_size("a receipt", RECEIPT_SIZE, n)
             if data[5]:
                 raise WireFormatError("reserved receipt byte 5 is not zero", reason="reserved")
             _, _, seq, status, cover, step, at, ref = _RECEIPT.unpack_from(data)
@@ -623,7 +629,7 @@ class Codec:
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
         if msg_type == MsgType.POLICY and reserved:  # byte 7 of a POLICY: its encoding id
             return self._unpack_compact(data, seq, flags, nx, nu, reserved, step)
-        allowed = _FLAG_FLOAT64 | (_FLAG_SEGMENT if msg_type == MsgType.POLICY else 0)
+        allowed = (_FLAG_FLOAT64 | _FLAG_SEGMENT) if msg_type == MsgType.POLICY else _FLAG_FLOAT64
         segment = bool(flags & _FLAG_SEGMENT) and msg_type == MsgType.POLICY
         if segment and n < _SEGMENT_HEADER_SIZE + CRC_SIZE:
             raise WireFormatError(f"{n} bytes is shorter than a segment header", reason="truncated")
@@ -646,19 +652,15 @@ class Codec:
                 )
             expected = policy_size(nx, nu, M, fmt, segment)
         if n != expected:
-            reason = "oversized" if n > expected else "truncated"
-            raise WireFormatError(
-                f"{msg_type.name} of these dimensions is {expected} bytes, got {n}", reason=reason
-            )
+            raise _wrong_size(f"{msg_type.name} of these dimensions", expected, n)
         offset = HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE
         origin = None
         if segment:
             (origin,) = _U32.unpack_from(data, _POLICY_HEADER_SIZE)
             offset = _SEGMENT_HEADER_SIZE
         count = (n - offset - CRC_SIZE) // _WIDTH[fmt]
-        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset).astype(
-            np.float64
-        )
+        # float32 values are widened (exactly) to float64 by the messages, which copy them
+        values = np.frombuffer(data, dtype=_DTYPE[fmt], count=count, offset=offset)
         if not np.isfinite(values).all():
             raise WireFormatError(
                 f"{msg_type.name} holds NaN or infinite values", reason="non_finite"
