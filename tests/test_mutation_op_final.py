@@ -1,0 +1,198 @@
+"""The operator node's predictor and its inputs, and a constant-gain controller with a
+compact encoding (``OperatorNode``, docs/MUTATION.md, "op, final round"):
+
+- a correction of the policy record rebuilds the predictor from the step it changed,
+  from the beliefs it kept since the last estimate, not from that estimate: the number of
+  propagations a step performs is seen through a predictor that counts them, and the
+  rebuilt predictor is bit for bit the one a propagation from the estimate gives;
+- with a linear predictor (its covariance does not depend on the inputs) a late switch
+  found after it is a desync;
+- the predictor is propagated with the policy's input clipped to the limits the node was
+  given (the robot's box), at both ends;
+- an LQR controller (no solver result, no nominal states) with a compact encoding over a
+  timed link.
+
+Written against the survivors of the whole ``make mutation`` run (commit 95e8e3c) in
+``evtele/nodes/operator_node.py``. The arm for 1 s and the double integrator, a few dozen
+node steps each, no episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evtele.control.policies import LQRPolicy
+from evtele.nodes.convert import estimate_msg, policy_msg
+from evtele.nodes.operator_node import OperatorNode
+from evtele.nodes.timeline import repropagate
+from evtele.policy_codec import PolicySelector, make_encoding
+from evtele.robot import SHIPPED_ROBOTS_DIR
+from evtele.sim.episode import build_setup
+from evtele.sim.linear import build_linear_setup, double_integrator
+from evtele.sim.task import load_task
+from evtele.transport.link import LinkSettings
+from evtele.wire import Codec, MsgType, PolicyMsg, ReceiptMsg, ReceiptStatus
+
+TASK = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
+
+
+class _Counting:
+    """The operator's predictor, counting its propagations (the work a step does)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.calls = 0
+
+    def predict(self, b, u):
+        self.calls += 1
+        return self.inner.predict(b, u)
+
+
+def _rebuilt(o: OperatorNode, **kw) -> OperatorNode:
+    """A node with ``o``'s parts (the simulator's), some replaced."""
+    args = dict(
+        wire_image=o.wire_image,
+        encoded_size=o.encoded_size,
+        lead_steps=o.lead_steps,
+        receipt_timeout=o.receipt_timeout,
+        segment_steps=o.segment_steps,
+        k_end=o.k_end,
+        limits=o.limits,
+        policy_selector=o.selector,
+        codec=o.codec,
+        u_min=o.u_min,
+        u_max=o.u_max,
+    )
+    args.update(kw)
+    predictor = args.pop("predictor", o.predictor)
+    return OperatorNode(predictor, o.controller, o.trigger, o.p_check, **args)
+
+
+def _late(k0: int, at: int, origin: int = 0) -> ReceiptMsg:
+    return ReceiptMsg(MsgType.POLICY, k0, at, ReceiptStatus.LATE, origin)
+
+
+def test_a_rebuild_propagates_from_the_changed_step_with_the_beliefs_kept_since_the_estimate():
+    """One-step segments from step 37 on. An estimate of step 36 adopted at 39 is
+    propagated to 39 (3 steps); the receipt at 41 that segment 37 took effect at 38
+    rebuilds from the belief at 37 (4 steps), and the two receipts at 45 from 40 (5) and
+    then from 42 (3), each from a belief the node kept, plus one propagation a step."""
+    link = LinkSettings("timed", latency_s=0.02, segment_steps=1)
+    o = build_setup(
+        load_task(TASK).with_overrides(duration_s=1.0, policy_encoding="full"), 0, link=link
+    ).operator
+    pred = _Counting(o.predictor)
+    op = _rebuilt(o, predictor=pred)
+    st = op.step(0, decide=True)
+    k0s = [m.k0 for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert k0s[:7] == list(range(37, 44))  # one-step segments, origin 0
+    calls: dict[int, int] = {}
+    est = None
+    for k in range(1, 46):
+        inbox: list = []
+        if k == 36:
+            est = estimate_msg(
+                type(st.p_check)(np.array(op.p_check.mean) + 0.01, np.array(op.p_check.cov), 36)
+            )
+        if k == 39:
+            inbox = [est]
+        if k == 41:
+            inbox = [_late(37, 38)]
+        if k == 45:
+            inbox = [_late(40, 41), _late(42, 43)]
+        before = pred.calls
+        s = op.step(k, inbox)
+        calls[k] = pred.calls - before
+        if k == 39:
+            assert s.adopted == 1
+    assert op.counters.receipts == 3
+    assert (calls[39], calls[41], calls[45]) == (3 + 1, 4 + 1, 5 + 3 + 1)
+    assert {calls[k] for k in calls if k not in (39, 41, 45)} == {1}
+    # the kept beliefs are a record of the same propagation: the same floats
+    base = op._base
+    assert base.k == 36
+    want = repropagate(o.predictor, base, 46, op.timeline)
+    np.testing.assert_array_equal(op.p_check.mean, want.mean)
+    np.testing.assert_array_equal(op.p_check.cov, want.cov)
+
+
+def _linear(link: LinkSettings | None):
+    return build_linear_setup(
+        double_integrator(0.01),
+        x0=np.array([1.0, 0.0]),
+        x_goal=np.zeros(2),
+        n_steps=40,
+        replan_every=20,
+        process_std=1e-3,
+        measurement_std=0.01,
+        C=np.array([[1.0, 0.0]]),
+        Q_lqr=np.diag([10.0, 1.0]),
+        R_lqr=np.array([[0.1]]),
+        delta_est=1.0,
+        delta_ctrl=1e-6,
+        seed=0,
+        link=link,
+    )
+
+
+def test_with_a_linear_predictor_a_late_switch_found_after_it_is_a_desync():
+    """The KF's covariance does not depend on the inputs: the rebuilt predictor has the
+    same covariance and another mean, and that is a desync from the policy's k0 to now."""
+    op = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    st = op.step(0, decide=True)
+    (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    k0 = msg.k0
+    assert k0 > 0 and msg.origin_step == k0
+    for k in range(1, k0 + 4):
+        op.step(k)
+    before = op.p_check
+    after = op.step(k0 + 4, [_late(k0, k0 + 2, origin=k0)]).p_check
+    assert op.counters.receipts == 1 and after.k == before.k == k0 + 4
+    np.testing.assert_array_equal(after.cov, before.cov)
+    assert not np.array_equal(after.mean, before.mean)
+    assert op.counters.desyncs_detected == 1
+    ev = op.desync_events[-1]
+    assert (ev.side, ev.start, ev.end) == ("operator", k0, k0 + 4)
+
+
+def test_the_predictor_is_propagated_with_the_input_clipped_to_the_nodes_limits():
+    """Limits narrower than the designed inputs (the node's limits are the robot's box):
+    every input the predictor is propagated with is the policy's clipped to them, as the
+    robot applies it, and both ends of both joints are reached."""
+    o = build_setup(load_task(TASK).with_overrides(duration_s=1.0), 0).operator
+    # joint 0's designed input falls from 4.8 to 1.9 N m over these steps, joint 1's
+    # from -0.1 to -0.7: a box inside both ranges
+    lo, hi = np.array([2.5, -0.5]), np.array([4.0, -0.2])
+    op = _rebuilt(o, u_min=lo, u_max=hi)
+    op.step(0, decide=True)
+    F, r = np.asarray(op.policy.F), np.asarray(op.policy.r)
+    us = []
+    for k in range(1, 30):
+        x = np.array(op.p_check.mean)
+        u = op.step(k).u_pred
+        np.testing.assert_array_equal(u, np.clip(F[k] @ x + r[k], lo, hi))
+        us.append(u)
+    us = np.array(us)
+    assert (us.min(axis=0) == lo).all() and (us.max(axis=0) == hi).all()
+
+
+@pytest.mark.parametrize("encoding", ["knots16", "knots8z"])
+def test_a_constant_gain_controller_sends_a_compact_policy_over_a_timed_link(encoding):
+    """An LQR controller has no solver result (no nominal states to encode around): its
+    one-row policy goes in the chosen encoding, from when it can arrive, and the decision
+    reports no iterations."""
+    o = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    assert not hasattr(o.controller, "last_result")
+    op = _rebuilt(o, policy_selector=PolicySelector(encoding))
+    st = op.step(0, decide=True)
+    dec = st.decision
+    assert dec is not None and dec.gamma and dec.iterations == 0 and not dec.replan_failed
+    (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert msg.horizon == 1 and msg.k0 == dec.k_valid > 0
+    assert dec.encoding == msg.encoding != "full"
+    c = o.controller  # its gain, from k_valid on, for ever
+    gain = LQRPolicy(c.F, c.r, k0=msg.k0, u_min=op.u_min, u_max=op.u_max)
+    want = Codec().preview(policy_msg(gain), make_encoding(msg.encoding))
+    assert msg.body == want.body
+    assert dec.bytes_sent == o.encoded_size(msg)
