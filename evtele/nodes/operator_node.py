@@ -33,6 +33,7 @@ the node itself, counted with its length.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, cast
@@ -143,7 +144,7 @@ class OperatorNode:
         self.lead_steps = lead_steps
         self.receipt_timeout = max(1, int(receipt_timeout))
         self.segment_steps = max(0, int(segment_steps))
-        self.k_end = k_end if k_end is not None else getattr(controller, "k_end", None)
+        self.k_end: int = k_end if k_end is not None else controller.k_end
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.nu = self.u_min.shape[0]
@@ -154,7 +155,7 @@ class OperatorNode:
         self.counters = NodeCounters()
         self.desync_events: list[DesyncEvent] = []
         self._pending: dict[tuple[int, int], _SentSegment] = {}
-        self._pending_min: int | None = None  # smallest k0 among them (None: recompute)
+        self._pending_min: float | None = None  # smallest k0 among them (None: recompute)
         self._history: dict[int, Gaussian] = {}  # p_check at each step since the estimate
         self.max_resends_per_step = 8
         # segments: the steps a policy takes effect later than the link needs, so that its
@@ -171,7 +172,7 @@ class OperatorNode:
     def policy_in_flight(self, k: int) -> bool:
         """A policy segment that should be in force at ``k`` has no receipt yet."""
         if self._pending_min is None:
-            self._pending_min = min((p.k0 for p in self._pending.values()), default=1 << 62)
+            self._pending_min = min((p.k0 for p in self._pending.values()), default=math.inf)
         return self._pending_min <= k
 
     # ------------------------------------------------------------- step
@@ -223,7 +224,7 @@ class OperatorNode:
     def _rebuild_from(self, k_changed: int, k: int) -> None:
         """Rebuild the predictor at ``k`` after the timeline changed from ``k_changed`` on."""
         start = max(self._base.k, k_changed)
-        b = self._history.get(start, self._base if start == self._base.k else None)
+        b = self._history.get(start)
         if b is None:
             b, start = self._base, self._base.k
         self._history = {j: v for j, v in self._history.items() if j < start}
@@ -273,16 +274,17 @@ class OperatorNode:
         """Replan from ``x_check_k`` and run the control trigger (16)."""
         x = np.array(self.p_check.mean)
         new = self.controller.design(k, x)
-        last_res = getattr(self.controller, "last_result", None)
-        k_end = self.k_end if self.k_end is not None else new.k0 + new.horizon
-        if getattr(last_res, "replan_failed", False) and len(self.timeline) > 0:
+        last_res = getattr(self.controller, "last_result", None)  # None: no solver (LQR)
+        failed = bool(getattr(last_res, "replan_failed", False))
+        iters = int(getattr(last_res, "iterations", 0))
+        k_end = self.k_end
+        if failed and len(self.timeline) > 0:
             # Every recovery step failed: keep the policy the robot has, send nothing.
             kept = self._executed(self.timeline, k, k_end, new)
             J_exec = float(self.controller.cost_of(kept, k, x))
-            iters = int(getattr(last_res, "iterations", 0))
             return ControlDecision(k, False, 0.0, 0.0, J_exec, J_exec, 0, iters, -1, True)
         k_valid, parts = self._plan(k, new)
-        old = None if len(self.timeline) == 0 else self._executed(self.timeline, k, k_end, new)
+        old = self._executed(self.timeline, k, k_end, new)  # None: the robot has none yet
         J_old = None if old is None else float(self.controller.cost_of(old, k, x))
         if not parts:
             candidate = old if old is not None else new
@@ -355,11 +357,9 @@ class OperatorNode:
             self.counters.sent += 1
             d_after = 0.0
         else:
-            J_exec = float(J_old) if J_old is not None else float("nan")
+            J_exec = float(J_old) if J_old is not None else math.nan
             d_after = d
-        iters = int(getattr(last_res, "iterations", 0)) if last_res is not None else 0
         kv = k_valid if gamma else -1
-        failed = bool(getattr(last_res, "replan_failed", False))
         return ControlDecision(
             k, gamma, d, d_after, J_new, J_exec, nbytes, iters, kv, failed, encoding
         )
@@ -396,13 +396,6 @@ class OperatorNode:
         names: list[str] = []
 
         def run_with(decoded_parts: Sequence[AffinePolicy]) -> float:
-            if (
-                len(decoded_parts) == 1
-                and len(parts) == 1
-                and parts[0].k0 == k
-                and not len(self.timeline)
-            ):
-                return float(self.controller.cost_of(decoded_parts[0], k, x))
             trial = self.timeline.copy()
             for p in decoded_parts:
                 trial.add(self._origin(k, p), p.k0, p.k0, p)
@@ -471,19 +464,17 @@ class OperatorNode:
                 # operator's record would be wrong until it hears so
                 lead += self.retry_margin
         k_valid = k + lead
+        # the controllers' policies are affine (F, r), which _tail relies on
+        whole = new if k_valid == k else _tail(new, k_valid)
         if new.horizon == 1:
             # a constant-gain policy (8) holds its one row for ever: one message
-            return k_valid, [_tail(new, k_valid) if k_valid > k else new]  # type: ignore[list-item]
+            return k_valid, [whole]  # type: ignore[list-item]
         if k_valid >= end:
             return k_valid, []
-        if k_valid == k and not self.segment_steps:
-            return k_valid, [new]  # type: ignore[list-item]
-        # as above: the controllers' policies are affine (F, r), which _tail relies on
-        tail = _tail(new, k_valid) if k_valid > k else new  # type: ignore[assignment]
         if not self.segment_steps:
-            return k_valid, [tail]  # type: ignore[list-item]
+            return k_valid, [whole]  # type: ignore[list-item]
         S = self.segment_steps
-        return k_valid, [_tail(tail, a, S) for a in range(k_valid, end, S)]
+        return k_valid, [_tail(new, a, S) for a in range(k_valid, end, S)]
 
     def _origin(self, k: int, part: Policy) -> int:
         """The origin a part decided at ``k`` is recorded under (``PolicyMsg.origin_step``):
@@ -549,7 +540,7 @@ class OperatorNode:
             backoff = 1 if urgent else min(8, 1 + sent.resends)
             sent.resend_at = k + self.receipt_timeout * backoff
             if not urgent:  # the backoff never carries it into its own steps
-                sent.resend_at = min(sent.resend_at, max(k + 1, sent.k0 - self.receipt_timeout))
+                sent.resend_at = min(sent.resend_at, sent.k0 - self.receipt_timeout)
             self.counters.retransmissions += 1
             out.append(sent.msg)
 
