@@ -19,10 +19,12 @@ node steps each, no episode.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from evtele.control.policies import LQRPolicy
+from evtele.control.policies import AffinePolicy, LQRPolicy
 from evtele.nodes.convert import estimate_msg, policy_msg
 from evtele.nodes.operator_node import OperatorNode
 from evtele.nodes.timeline import repropagate
@@ -76,8 +78,9 @@ def _late(k0: int, at: int, origin: int = 0) -> ReceiptMsg:
 def test_a_rebuild_propagates_from_the_changed_step_with_the_beliefs_kept_since_the_estimate():
     """One-step segments from step 37 on. An estimate of step 36 adopted at 39 is
     propagated to 39 (3 steps); the receipt at 41 that segment 37 took effect at 38
-    rebuilds from the belief at 37 (4 steps), and the two receipts at 45 from 40 (5) and
-    then from 42 (3), each from a belief the node kept, plus one propagation a step."""
+    rebuilds from the belief at 37 (4 steps), and the two receipts at 45 from 42, which
+    the step there kept (3), then from 43, which that rebuild kept (2): each from a belief
+    the node kept, plus one propagation a step."""
     link = LinkSettings("timed", latency_s=0.02, segment_steps=1)
     o = build_setup(
         load_task(TASK).with_overrides(duration_s=1.0, policy_encoding="full"), 0, link=link
@@ -100,14 +103,14 @@ def test_a_rebuild_propagates_from_the_changed_step_with_the_beliefs_kept_since_
         if k == 41:
             inbox = [_late(37, 38)]
         if k == 45:
-            inbox = [_late(40, 41), _late(42, 43)]
+            inbox = [_late(42, 43), _late(43, 44)]
         before = pred.calls
         s = op.step(k, inbox)
         calls[k] = pred.calls - before
         if k == 39:
             assert s.adopted == 1
     assert op.counters.receipts == 3
-    assert (calls[39], calls[41], calls[45]) == (3 + 1, 4 + 1, 5 + 3 + 1)
+    assert (calls[39], calls[41], calls[45]) == (3 + 1, 4 + 1, 3 + 2 + 1)
     assert {calls[k] for k in calls if k not in (39, 41, 45)} == {1}
     # the kept beliefs are a record of the same propagation: the same floats
     base = op._base
@@ -196,3 +199,137 @@ def test_a_constant_gain_controller_sends_a_compact_policy_over_a_timed_link(enc
     want = Codec().preview(policy_msg(gain), make_encoding(msg.encoding))
     assert msg.body == want.body
     assert dec.bytes_sent == o.encoded_size(msg)
+
+
+# ------------------------------------------------------------ leads and resends, by hand
+T = 5  # receipt_timeout of the nodes built below
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """The simulator's operator for 1 s of the arm (100 steps), ideal link: its parts."""
+    return build_setup(load_task(TASK).with_overrides(duration_s=1.0), 0).operator
+
+
+def _segment_bytes(o: OperatorNode, S: int) -> int:
+    """Bytes of an S-step segment in the full encoding (its shape fixes its size)."""
+    zero = AffinePolicy(0, np.zeros((S, 2, 4)), np.zeros((S, 2)))
+    return int(o.encoded_size(policy_msg(zero, origin=0)))
+
+
+def _sends(op: OperatorNode, n_steps: int) -> dict[int, list[int]]:
+    """k0 -> the steps each policy message went at (no receipt ever comes)."""
+    sent: dict[int, list[int]] = {}
+    for k in range(n_steps):
+        for m in op.step(k, decide=k == 0).outbox:
+            if isinstance(m, PolicyMsg):
+                sent.setdefault(int(m.k0), []).append(k)
+    return sent
+
+
+@pytest.mark.parametrize("linear", [False, True], ids=["ilqg", "lqr"])
+def test_a_link_that_delivers_within_the_step_takes_the_policy_at_once(arm, linear):
+    """Sizes known and a lead of 0 steps: the policy takes effect at the decision's step,
+    as one message (the whole horizon, or the one row of a constant gain)."""
+    o = _linear(LinkSettings("timed", latency_s=0.02)).operator if linear else arm
+    op = _rebuilt(o, encoded_size=o.encoded_size, lead_steps=lambda k, n: 0)
+    st = op.step(0, decide=True)
+    assert st.decision.k_valid == 0
+    sent = [(m.k0, m.horizon) for m in st.outbox if isinstance(m, PolicyMsg)]
+    assert sent == [(0, 1 if linear else 100)]
+
+
+@pytest.mark.parametrize("spare", [0, -1])
+def test_a_compact_stream_is_sized_as_sent_nominal_states_and_origin_included(arm, spare):
+    """knots16 segments are encoded around their nominal states, with their origin, and
+    that is their size: the stream is sized as its first segment as it would be sent,
+    times the segments of the horizon. A link that carries exactly those bytes at once
+    takes it from the retry margin on; one that carries a byte less cannot deliver it."""
+    S = 10
+    c = arm.controller
+    c.reset()  # a cold start: the design below is the same
+    new = c.design(0, np.array(arm.p_check.mean))
+    xs = np.asarray(c.last_result.xs)
+    first = AffinePolicy(0, np.asarray(new.F)[:S], np.asarray(new.r)[:S], new.u_min, new.u_max)
+    sent_as = Codec().preview(policy_msg(first, origin=0, x_ref=xs[:S]), make_encoding("knots16"))
+    one = int(arm.encoded_size(sent_as))  # the stream is sized on its first segment
+    bare = Codec().preview(policy_msg(first, origin=0), make_encoding("knots16"))
+    assert one != int(arm.encoded_size(bare))  # the nominal states change the size
+    cap = 10 * one + spare  # the horizon's 10 segments
+    c.reset()
+    op = _rebuilt(
+        arm,
+        policy_selector=PolicySelector("knots16"),
+        receipt_timeout=T,
+        segment_steps=S,
+        encoded_size=arm.encoded_size,
+        lead_steps=lambda k, n: 0 if n <= cap else 10**6,
+    )
+    dec = op.step(0, decide=True).decision
+    if spare == 0:
+        assert dec.gamma and dec.k_valid == 2 * T
+    else:
+        assert not dec.gamma and dec.k_valid == -1
+
+
+def test_a_segments_receipt_is_due_after_the_streams_bytes_up_to_it_arrived(arm):
+    """A link that takes one step per segment's bytes (rounded up): segment i of the
+    stream arrives i + 1 steps after the decision, and goes again T steps after that;
+    the robot accepts segments up to 31 steps ahead (max_lead_steps 41 less 2 T), so the
+    segment at 31 goes with the decision and those beyond it wait until 31 steps ahead."""
+    S = 10
+    one = _segment_bytes(arm, S)
+    limits = dataclasses.replace(arm.limits, max_lead_steps=41)
+    op = _rebuilt(
+        arm,
+        receipt_timeout=T,
+        segment_steps=S,
+        encoded_size=arm.encoded_size,
+        lead_steps=lambda k, n: -(-n // one),
+        limits=limits,
+        policy_selector=None,
+    )
+    sent = _sends(op, 16)
+    # the lead: 1 step (the first segment's bytes), and the retry margin 2 T
+    assert sorted(sent) == [11, 21, 31, 41]
+    assert sent[11][:2] == [0, 6] and sent[21][:2] == [0, 7] and sent[31][:2] == [0, 8]
+    assert sent[41] == [10]  # 41 - 31 steps ahead: released, its own arrival counts then
+
+
+def test_a_segment_further_ahead_backs_off_up_to_eight_timeouts():
+    """T = 1, no lead, no receipts: the last segment (steps 90..99) goes again after 2, 3,
+    ... 8 timeouts, then every 8 (its first time again waits a step: 8 a step at most)."""
+    o = build_setup(load_task(TASK).with_overrides(duration_s=1.0), 0).operator
+    op = _rebuilt(
+        o, receipt_timeout=1, segment_steps=10, encoded_size=None, lead_steps=None, limits=None
+    )
+    steps = _sends(op, 70)[90]
+    assert steps[:2] == [0, 2]
+    assert np.diff(steps[1:]).tolist()[:10] == [2, 3, 4, 5, 6, 7, 8, 8, 8, 8]
+
+
+def test_a_segment_whose_last_step_is_the_current_one_is_past():
+    """T = 1, 2-step segments, no receipts: at most one segment whose steps are all past
+    goes again per step, and a segment [k0, k0 + 2) is past at step k0 + 2."""
+    o = build_setup(load_task(TASK).with_overrides(duration_s=1.0), 0).operator
+    op = _rebuilt(
+        o, receipt_timeout=1, segment_steps=2, encoded_size=None, lead_steps=None, limits=None
+    )
+    n_past = []
+    for k in range(40):
+        out = op.step(k, decide=k == 0).outbox
+        k0s = [int(m.k0) for m in out if isinstance(m, PolicyMsg)]
+        n_past.append(sum(1 for k0 in k0s if k0 + 2 <= k))
+    assert max(n_past) == 1 and n_past.count(1) > 10
+
+
+def test_a_one_row_policy_on_a_one_step_segmented_link_waits_for_its_own_bytes():
+    """A constant-gain policy on a link of one-step segments goes as one segment: its
+    lead is that of its own bytes (the stream has one segment), then the retry margin."""
+    o = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    op = _rebuilt(o, segment_steps=1, lead_steps=lambda k, n: n // 10)
+    st = op.step(0, decide=True)
+    (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
+    nbytes = o.encoded_size(msg)
+    assert nbytes >= 20 and msg.horizon == 1 and msg.origin == 0
+    assert st.decision.k_valid == msg.k0 == nbytes // 10 + 2 * o.receipt_timeout
