@@ -144,7 +144,7 @@ class OperatorNode:
         self.lead_steps = lead_steps
         self.receipt_timeout = max(1, int(receipt_timeout))
         self.segment_steps = max(0, int(segment_steps))
-        self.k_end: int = k_end if k_end is not None else controller.k_end
+        self.k_end = k_end if k_end is not None else getattr(controller, "k_end", None)
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
         self.nu = self.u_min.shape[0]
@@ -277,7 +277,7 @@ class OperatorNode:
         last_res = getattr(self.controller, "last_result", None)  # None: no solver (LQR)
         failed = bool(getattr(last_res, "replan_failed", False))
         iters = int(getattr(last_res, "iterations", 0))
-        k_end = self.k_end
+        k_end = self.k_end if self.k_end is not None else new.k0 + new.horizon
         if failed and len(self.timeline) > 0:
             # Every recovery step failed: keep the policy the robot has, send nothing.
             kept = self._executed(self.timeline, k, k_end, new)
@@ -288,8 +288,8 @@ class OperatorNode:
         J_old = None if old is None else float(self.controller.cost_of(old, k, x))
         if not parts:
             candidate = old if old is not None else new
-        elif k_valid == k and len(parts) == 1 and parts[0] is new:
-            candidate = new  # the solver's own cost (the ideal link: the paper's case)
+        elif parts[0] is new:  # the whole policy from k (_plan), the ideal link's case
+            candidate = new  # the solver's own cost (the paper's case)
         else:
             trial = self.timeline.copy()
             for part in parts:
@@ -389,7 +389,7 @@ class OperatorNode:
         codec = self.codec if self.codec is not None else Codec()
         last = getattr(self.controller, "last_result", None)
         xs = None
-        if last is not None and getattr(last, "policy", None) is new:
+        if last is not None and last.policy is new:
             xs = np.asarray(last.xs)
         segmented = self.segment_steps > 0
         chosen: list[PolicyMsg] = []
@@ -431,7 +431,7 @@ class OperatorNode:
 
         last = getattr(self.controller, "last_result", None)
         x_ref = None
-        if last is not None and getattr(last, "policy", None) is new:
+        if last is not None and last.policy is new:
             j = part.k0 - k
             x_ref = np.asarray(last.xs)[j : j + part.horizon]
         name = "knots16z" if self.selector.encoding == "auto" else self.selector.encoding
