@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from evtele.control.policies import AffinePolicy, LQRPolicy
-from evtele.nodes.convert import estimate_msg, policy_msg
+from evtele.nodes.convert import estimate_msg, policy_from_wire, policy_msg
 from evtele.nodes.operator_node import OperatorNode
 from evtele.nodes.timeline import repropagate
 from evtele.policy_codec import PolicySelector, make_encoding
@@ -34,6 +34,7 @@ from evtele.sim.episode import build_setup
 from evtele.sim.linear import build_linear_setup, double_integrator
 from evtele.sim.task import load_task
 from evtele.transport.link import LinkSettings
+from evtele.triggers import ControlTrigger
 from evtele.wire import Codec, MsgType, PolicyMsg, ReceiptMsg, ReceiptStatus
 
 TASK = SHIPPED_ROBOTS_DIR / "two_link_arm" / "reach.toml"
@@ -333,3 +334,33 @@ def test_a_one_row_policy_on_a_one_step_segmented_link_waits_for_its_own_bytes()
     nbytes = o.encoded_size(msg)
     assert nbytes >= 20 and msg.horizon == 1 and msg.origin == 0
     assert st.decision.k_valid == msg.k0 == nbytes // 10 + 2 * o.receipt_timeout
+
+
+@pytest.mark.parametrize("j_pi", ["nominal", "sigma_points"])
+def test_a_compact_candidate_is_costed_as_the_robot_decodes_it_within_the_nodes_limits(arm, j_pi):
+    """Limits narrower than the controller's box (the node's are the robot's): a later
+    decision that sends nothing reports J of the compact candidate decoded with the node's
+    limits, as the robot would run it (nominal, or over the sigma points)."""
+    lo, hi = np.array([2.5, -0.5]), np.array([4.0, -0.2])
+    never = ControlTrigger(1e30)  # only the first decision sends
+    op = _rebuilt(arm, u_min=lo, u_max=hi, policy_selector=PolicySelector("knots16"))
+    op.trigger = never
+    op.j_pi = j_pi
+    assert op.step(0, decide=True).decision.gamma
+    for k in range(1, 10):
+        op.step(k)
+    st = op.step(10, decide=True)
+    dec = st.decision
+    assert not dec.gamma and dec.encoding == "knots16"
+    res = op.controller.last_result
+    new = res.policy
+    codec = op.codec if op.codec is not None else Codec()
+    msg = codec.preview(
+        policy_msg(new, x_ref=np.asarray(res.xs)[: new.horizon]), make_encoding("knots16")
+    )
+    decoded = policy_from_wire(msg, lo, hi)
+    xs = [st.p_check.mean] if j_pi == "nominal" else list(st.p_check.sigma_points())
+    J = [float(op.controller.cost_of(decoded, 10, x)) for x in xs]
+    assert dec.J_new == (J[0] if j_pi == "nominal" else float(np.mean(J)))
+    wide = policy_from_wire(msg, arm.u_min, arm.u_max)  # the controller's box: another J
+    assert dec.J_new != float(op.controller.cost_of(wide, 10, st.p_check.mean))
