@@ -22,6 +22,12 @@ from evtele.wire import EstimateMsg, MsgType, PolicyMsg, ReceiptMsg
 
 TS = 0.01
 
+#: A generous bound for tests that take milliseconds (their bus loop is run by hand): a
+#: mutant that makes a loop endless (``TimedLink._advance``, ``frames_of``) fails here in
+#: seconds instead of hanging until mutmut's own timeout. The two slower
+#: tests (0.3 to 0.9 s each under mutmut) have a bound of their own.
+pytestmark = pytest.mark.timeout(5)
+
 
 def _timed(transport: dict | None = None, **kw) -> TimedLink:
     return TimedLink(
@@ -58,6 +64,7 @@ def _order(got) -> list[tuple[str, int]]:
 
 
 # ----------------------------------------------------------------------- frames
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize("fd", [False, True])
 @pytest.mark.parametrize("blocksize", [0, 3, 4])
 def test_the_frames_of_a_message_are_its_iso_tp_frames_and_flow_control(fd, blocksize):
@@ -366,6 +373,7 @@ def test_what_a_lost_frame_costs_its_message_and_its_sender(
 
 
 # ---------------------------------------------------------------- loss model
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize(("loss", "burst"), [(0.2, 1.0), (0.2, 2.0), (0.1, 3.0)])
 def test_the_loss_rate_and_burst_length_are_what_was_asked(loss, burst):
     link = _timed(loss=loss, burst_length=burst, seed=11)

@@ -130,10 +130,9 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--can-interface",
         choices=("virtual", "socketcan"),
-        default=None,
         help="virtual (in-process, default) or socketcan",
     )
-    group.add_argument("--can-channel", default=None, help="e.g. vcan0 or can0 (implies socketcan)")
+    group.add_argument("--can-channel", help="e.g. vcan0 or can0 (implies socketcan)")
     group.add_argument(
         "--float-format",
         choices=("float32", "float64"),
@@ -160,24 +159,21 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--link",
         choices=("ideal", "timed"),
-        default=None,
         help="ideal: lockstep, as the paper; timed: bus time, latency, jitter, loss "
         "(default: the task's [link] model, else ideal on memory and timed on CAN)",
     )
-    group.add_argument("--latency", type=float, default=None, help="fixed latency, s (timed)")
-    group.add_argument("--jitter", type=float, default=None, help="uniform jitter 0..S, s")
-    group.add_argument("--loss", type=float, default=None, help="frame loss probability in [0, 1)")
+    group.add_argument("--latency", type=float, help="fixed latency, s (timed)")
+    group.add_argument("--jitter", type=float, help="uniform jitter 0..S, s")
+    group.add_argument("--loss", type=float, help="frame loss probability in [0, 1)")
     group.add_argument(
         "--burst-length",
         type=float,
-        default=None,
         help="mean burst length in frames (Gilbert-Elliott); 1 = independent loss",
     )
-    group.add_argument("--link-seed", type=int, default=None, help="seed of the link's draws")
+    group.add_argument("--link-seed", type=int, help="seed of the link's draws")
     group.add_argument(
         "--segment-steps",
         type=int,
-        default=None,
         help="send policies in segments of N steps (0: whole; default: whole on a lossless "
         "link, else the longest segment a lossy link delivers at least every other time)",
     )
@@ -198,7 +194,8 @@ def link_from_args(args: argparse.Namespace, base: Any, transport: str) -> Any:
     if not given:
         return base
     if base is None:
-        timed = transport == "can" or any(k not in ("kind", "seed", "segment_steps") for k in given)
+        # a flag only a timed link has makes it timed (--link, if given, replaces the guess)
+        timed = transport == "can" or any(k not in ("seed", "segment_steps") for k in given)
         base = LinkSettings(kind="timed" if timed else "ideal")
     try:
         return replace(base, **given)

@@ -322,7 +322,7 @@ class TimedLink(Link):
         self._bad = False  # Gilbert-Elliott state
         p, L = settings.loss, settings.burst_length
         self._p_bg = 1.0 / L  # probability to leave the bad state after a frame
-        self._p_gb = 0.0 if p == 0 else p / (L * (1.0 - p))  # ... to enter it
+        self._p_gb = p / (L * (1.0 - p))  # ... to enter it (0.0 when p is 0)
         self._frame_time: dict[int, float] = {}
         self._message_time: dict[int, float] = {}
         self._acks_due: list[tuple[float, int]] = []  # (ready time, can id)
@@ -424,7 +424,7 @@ class TimedLink(Link):
                 earliest = min(earliest, ready)
                 can_id = tr.frames[tr.i][0]
                 if ready <= now and (best_id is None or can_id < best_id):
-                    best_id, best_tr, best_ack = can_id, tr, -1
+                    best_id, best_tr = can_id, tr  # best_ack is read only for an ack
             for j, (ready, can_id) in enumerate(self._acks_due):
                 earliest = min(earliest, ready)
                 if ready <= now and (best_id is None or can_id < best_id):

@@ -109,7 +109,7 @@ class IsoTpProfile:
         if n <= _FF_SHORT_MAX:
             pci = bytes([0x10 | (n >> 8), n & 0xFF])
         else:
-            pci = bytes([0x10, 0x00]) + n.to_bytes(4, "big")
+            pci = bytes([0x10, 0x00]) + n.to_bytes(4)  # big-endian, as every ISO-TP length
         head = self._ff_payload(n)
         frames = [pci + payload[:head]]
         per_cf = self.tx_dl - 1
@@ -192,7 +192,7 @@ class Reassembler:
             return
         length, start = ((frame[0] & 0x0F) << 8) | frame[1], 2
         if length == 0:
-            length, start = int.from_bytes(frame[2:6], "big"), 6
+            length, start = int.from_bytes(frame[2:6]), 6
         if length <= len(frame) - start:  # would have fitted fewer frames
             self._error("isotp_bad_frame")
             return
