@@ -17,7 +17,7 @@ from evtele.transport import create_transport, ids
 from evtele.transport.base import bus_timing
 from evtele.transport.canlog import read_can_log_entries
 from evtele.transport.config import add_link_arguments, add_transport_arguments, link_from_args
-from evtele.transport.link import LinkSettings, TimedLink
+from evtele.transport.link import IdealLink, LinkSettings, TimedLink
 from evtele.transport.memory import MemoryTransport
 from evtele.transport.segmentation import IsoTpProfile, Reassembler
 from evtele.wire import Codec, EstimateMsg, MsgType, PolicyMsg, ReceiptMsg
@@ -71,6 +71,25 @@ def test_without_jitter_frame_k_is_lost_when_the_seeds_draw_k_is_below_the_loss(
     want = np.random.default_rng(seed).random(n) < loss
     assert 30 < sum(lost) < 90
     assert lost == want.tolist()
+
+
+def test_messages_the_link_delivered_and_the_receiver_refused_are_counted_as_destroyed():
+    """A forged estimate injected with a sequence number the robot is about to use makes
+    the genuine one a duplicate: the model delivered it, the transport did not."""
+    tr = create_transport("memory")
+    link = IdealLink(tr, TS)
+    est = [EstimateMsg(k, np.full(4, float(k)), np.eye(4)) for k in range(5)]
+    link.submit("robot", [est[0]], 0.0)
+    assert [m.step for m in link.collect("operator", 0.0)] == [0]  # sequence number 0
+    for forged_seq, (a, b) in ((2, (1, 2)), (4, (3, 4))):
+        tr.inject("operator", tr.codec.encode(EstimateMsg(99, np.zeros(4), np.eye(4)), forged_seq))
+        assert [m.step for m in link.collect("operator", 0.1 * a)] == [99]
+        link.submit("robot", [est[a], est[b]], 0.1 * a)
+        assert [m.step for m in link.collect("operator", 0.1 * a)] == [a]  # b: a duplicate
+    s = link.stats(1.0)
+    assert s["messages_destroyed"] == link.physical_losses == 2
+    assert s["messages_lost"] == 2  # none lost by the (ideal) model
+    assert tr.rejections.by_reason()["duplicate"] == 2
 
 
 # -------------------------------------------------------------- ISO-TP receive

@@ -165,13 +165,10 @@ class Link(ABC):
             ep = self.transport.endpoint(_PEER[side])
             for _, msg in due:
                 ep.send(msg)
-            sync = getattr(self.transport, "sync", None)
-            if sync is not None:
-                sync()
+            self.transport.sync()
         got = self.transport.endpoint(side).receive()
-        if len(got) < len(due):
-            # the model delivered them, the real bus did not (e.g. a hostile frame)
-            self.physical_losses += len(due) - len(got)
+        # those the model delivered and the real bus did not (e.g. a hostile frame)
+        self.physical_losses += max(0, len(due) - len(got))
         return got
 
     def lead_s(self, side: Side, nbytes: int, t_s: float) -> float:
