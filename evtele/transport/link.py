@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import heapq
+import itertools
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -312,7 +313,7 @@ class TimedLink(Link):
             "robot": [],
             "operator": [],
         }
-        self._n = 0
+        self._order = itertools.count()  # ties in the queues and the arrivals: first come first
         self.frames_sent = 0
         self.frames_lost = 0
         self.coalesced = 0  # messages sent again while their copy still waited in the queue
@@ -391,8 +392,8 @@ class TimedLink(Link):
         frames = self.frames_of(side, kind, self.log.nbytes[row])
         self.log.frames[row] = len(frames)
         total = sum(self._time_of(length) for _, length, _ in frames)
-        self._n += 1
-        priority = (0.0, self._n)  # first in, first out
+        n = next(self._order)
+        priority = (0.0, n)  # first in, first out
         if isinstance(msg, PolicyMsg):
             # The operator's queue serves the steps the robot needs first: a segment sent
             # again overtakes segments for later steps. One whose steps are all past goes as
@@ -400,7 +401,7 @@ class TimedLink(Link):
             # so its predictor) waits on its receipt.
             now = math.floor(t_s / self.ts_s + 1e-9)
             expired = msg.k0 + msg.horizon <= now
-            priority = ((now + 0.5) if expired else float(msg.k0), self._n)
+            priority = ((now + 0.5) if expired else float(msg.k0), n)
         tr = _Transfer(row, side, msg, frames, t_s, total, priority)
         q = self._channels[(side, kind)].queue
         lo = 1 if q and q[0].i > 0 else 0  # a transfer under way is not interrupted
@@ -482,8 +483,7 @@ class TimedLink(Link):
         arrive = end + s.latency_s + jitter
         self.log.delivered_s[tr.row] = arrive
         peer = _PEER[tr.side]
-        self._n += 1
-        heapq.heappush(self._arrivals[peer], (arrive, self._n, tr.row, tr.msg))
+        heapq.heappush(self._arrivals[peer], (arrive, next(self._order), tr.row, tr.msg))
         if self._acks:
             self._acks_due.append((end, _ACK_IDS[peer]))
 
