@@ -20,6 +20,7 @@ from evtele.transport.config import add_link_arguments, add_transport_arguments,
 from evtele.transport.link import IdealLink, LinkSettings, TimedLink
 from evtele.transport.memory import MemoryTransport
 from evtele.transport.segmentation import IsoTpProfile, Reassembler
+from evtele.transport.timing import CanBitTiming, LinkModel
 from evtele.wire import Codec, EstimateMsg, MsgType, PolicyMsg, ReceiptMsg
 
 TS = 0.01
@@ -176,6 +177,16 @@ def test_the_memory_transport_models_the_bus_it_is_given():
     assert t.link_model.timing != MemoryTransport(fd=True).link_model.timing
     fd = MemoryTransport(fd=True, data_bitrate=8_000_000).link_model.cost(200).bus_time_s
     assert fd < MemoryTransport(fd=True).link_model.cost(200).bus_time_s
+
+
+def test_a_message_cost_is_of_the_size_asked_for():
+    for model in (LinkModel(), LinkModel(CanBitTiming(fd=True), acks=False)):
+        for n in (1, 7, 8, 63, 4096):
+            cost = model.cost(n)
+            assert (cost.payload_bytes, cost.frames) == (
+                n,
+                model.profile.frame_count(n) + model.acks,
+            )
 
 
 # ------------------------------------------------------------------ flags
