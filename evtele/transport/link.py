@@ -234,17 +234,13 @@ class IdealLink(Link):
     def __init__(self, transport: Any, ts_s: float) -> None:
         super().__init__(transport, ts_s)
         self._queue: dict[str, list[tuple[int, Message]]] = {"robot": [], "operator": []}
-        self._endpoints: dict[str, Any] = {}
 
     def collect(self, side: Side, t_s: float) -> list[Message]:
         # Nothing queued for this side (most phases of most steps): the link delivers
         # nothing, so only what the transport itself holds comes back, as in Link.collect.
         if self._queue[side]:
             return super().collect(side, t_s)
-        ep = self._endpoints.get(side)
-        if ep is None:
-            ep = self._endpoints[side] = self.transport.endpoint(side)
-        return ep.receive()  # type: ignore[no-any-return]
+        return self.transport.endpoint(side).receive()  # type: ignore[no-any-return]
 
     def _submit(self, side: Side, msg: Message, t_s: float, row: int) -> None:
         self.log.delivered_s[row] = t_s
