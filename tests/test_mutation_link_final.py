@@ -12,6 +12,7 @@ import math
 
 import can
 import numpy as np
+import pytest
 
 from evtele.transport import create_transport, ids
 from evtele.transport.base import bus_timing
@@ -20,7 +21,7 @@ from evtele.transport.config import add_link_arguments, add_transport_arguments,
 from evtele.transport.link import IdealLink, LinkSettings, TimedLink
 from evtele.transport.memory import MemoryTransport
 from evtele.transport.segmentation import IsoTpProfile, Reassembler
-from evtele.transport.timing import CanBitTiming, LinkModel
+from evtele.transport.timing import CanBitTiming, LinkModel, classic_frame_bits, fd_frame_bits
 from evtele.wire import Codec, EstimateMsg, MsgType, PolicyMsg, ReceiptMsg
 
 TS = 0.01
@@ -131,6 +132,42 @@ def test_a_can_fd_single_frame_over_seven_bytes_carries_its_length_in_byte_one()
         frame = fd.segment(bytes(n))[0]
         assert frame[:2] == bytes([0x00, n])
         assert Reassembler().feed(frame) == bytes(n)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+@pytest.mark.parametrize("blocksize", [0, 3])
+def test_the_frame_lengths_of_a_message_are_those_of_its_frames(fd, blocksize):
+    prof = IsoTpProfile(fd=fd, blocksize=blocksize)
+    for n in (*range(1, 140), 4094, 4095, 4096, 4097, 5000):
+        groups, fc = prof.frame_lengths(n)
+        frames = prof.segment(bytes(n))
+        assert [length for length, count in groups for _ in range(count)] == [
+            len(f) for f in frames
+        ], n
+        blocks = math.ceil((len(frames) - 1) / blocksize) if blocksize else 1
+        assert fc == (0 if len(frames) == 1 else blocks), n
+
+
+# ---------------------------------------------------------------- bit timing
+@pytest.mark.parametrize("fd", [False, True])
+def test_the_frame_time_is_that_of_the_bits_of_the_bus_given(fd):
+    kw = {"extended_id": True, "stuffing": "none", "ifs_bits": 7}
+    bus = CanBitTiming(bitrate=250_000, data_bitrate=4_000_000, fd=fd, **kw)
+    for n in (0, 1, 8) if not fd else (0, 8, 12, 64):
+        if fd:
+            nominal, data = fd_frame_bits(n, **kw)
+            assert bus.frame_time_s(n) == nominal / 250_000 + data / 4_000_000
+            assert bus.frame_time_s(n, brs=False) == (nominal + data) / 250_000
+        else:
+            assert bus.frame_time_s(n) == classic_frame_bits(n, **kw) / 250_000
+
+
+def test_a_29_bit_identifier_adds_its_bits_and_their_worst_case_stuffing():
+    for n in (0, 8):  # classic: 20 more bits in the stuffed region, 5 stuff bits
+        assert classic_frame_bits(n, extended_id=True) - classic_frame_bits(n) == 20 + 5
+    for n in (0, 8, 64):  # CAN FD: 19 more arbitration bits (SRR, IDE, 18-bit id), 4 stuff bits
+        assert fd_frame_bits(n, extended_id=True)[0] - fd_frame_bits(n)[0] == 19 + 4
+    assert classic_frame_bits(8, stuffing="none", ifs_bits=0) == 34 + 64 + 10
 
 
 # ---------------------------------------------------------------- CAN log
