@@ -266,7 +266,8 @@ class _Transfer:
     frames: list[tuple[int, int, str]]  # (can id, data length, role)
     ready_s: float
     remaining_s: float = 0.0  # bus time of the frames not sent yet
-    priority: tuple[float, int] = (0.0, 0)  # the sender's queue order (lowest first)
+    #: the sender's queue order: lowest first, equal ones first in, first out (bisect_right)
+    priority: float = 0.0
     i: int = 0
     failed: bool = False
     timeout_after: bool = False  # the sender waits N_Bs after its last frame, then gives up
@@ -309,7 +310,7 @@ class TimedLink(Link):
             "robot": [],
             "operator": [],
         }
-        self._order = itertools.count()  # ties in the queues and the arrivals: first come first
+        self._order = itertools.count()  # ties between arrivals: first delivered first
         self.frames_sent = 0
         self.frames_lost = 0
         self.coalesced = 0  # messages sent again while their copy still waited in the queue
@@ -388,8 +389,7 @@ class TimedLink(Link):
         frames = self.frames_of(side, kind, self.log.nbytes[row])
         self.log.frames[row] = len(frames)
         total = sum(self._time_of(length) for _, length, _ in frames)
-        n = next(self._order)
-        priority = (0.0, n)  # first in, first out
+        tr = _Transfer(row, side, msg, frames, t_s, total)
         if isinstance(msg, PolicyMsg):
             # The operator's queue serves the steps the robot needs first: a segment sent
             # again overtakes segments for later steps. One whose steps are all past goes as
@@ -397,12 +397,11 @@ class TimedLink(Link):
             # so its predictor) waits on its receipt.
             now = math.floor(t_s / self.ts_s + 1e-9)
             expired = msg.k0 + msg.horizon <= now
-            priority = ((now + 0.5) if expired else float(msg.k0), n)
-        tr = _Transfer(row, side, msg, frames, t_s, total, priority)
+            tr.priority = (now + 0.5) if expired else float(msg.k0)
         q = self._channels[(side, kind)].queue
         lo = 1 if q and q[0].i > 0 else 0  # a transfer under way is not interrupted
         keys = [x.priority for x in q[lo:]]
-        q.insert(lo + bisect.bisect_right(keys, priority), tr)
+        q.insert(lo + bisect.bisect_right(keys, tr.priority), tr)
 
     def _advance(self, t_s: float) -> None:
         """Run the bus until every frame that starts before ``t_s`` has been sent."""
