@@ -162,6 +162,27 @@ def test_the_frame_time_is_that_of_the_bits_of_the_bus_given(fd):
             assert bus.frame_time_s(n) == classic_frame_bits(n, **kw) / 250_000
 
 
+@pytest.mark.parametrize(
+    ("kw", "refused"),
+    [
+        ({"bitrate": 0}, True),
+        ({"data_bitrate": 0}, True),
+        ({"bitrate": -1}, True),
+        ({"stuffing": "some"}, True),
+        ({"ifs_bits": -1}, True),
+        ({"bitrate": 1, "data_bitrate": 1, "ifs_bits": 0, "stuffing": "none"}, False),
+    ],
+)
+def test_a_bus_timing_refuses_what_has_no_bus_time(kw, refused):
+    if refused:
+        with pytest.raises(ValueError):
+            CanBitTiming(**kw)
+    else:
+        assert CanBitTiming(**kw).frame_time_s(0) == classic_frame_bits(
+            0, stuffing="none", ifs_bits=0
+        )
+
+
 def test_a_29_bit_identifier_adds_its_bits_and_their_worst_case_stuffing():
     for n in (0, 8):  # classic: 20 more bits in the stuffed region, 5 stuff bits
         assert classic_frame_bits(n, extended_id=True) - classic_frame_bits(n) == 20 + 5
