@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import heapq
+import itertools
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -165,13 +166,10 @@ class Link(ABC):
             ep = self.transport.endpoint(_PEER[side])
             for _, msg in due:
                 ep.send(msg)
-            sync = getattr(self.transport, "sync", None)
-            if sync is not None:
-                sync()
+            self.transport.sync()
         got = self.transport.endpoint(side).receive()
-        if len(got) < len(due):
-            # the model delivered them, the real bus did not (e.g. a hostile frame)
-            self.physical_losses += len(due) - len(got)
+        # those the model delivered and the real bus did not (e.g. a hostile frame)
+        self.physical_losses += max(0, len(due) - len(got))
         return got
 
     def lead_s(self, side: Side, nbytes: int, t_s: float) -> float:
@@ -236,17 +234,13 @@ class IdealLink(Link):
     def __init__(self, transport: Any, ts_s: float) -> None:
         super().__init__(transport, ts_s)
         self._queue: dict[str, list[tuple[int, Message]]] = {"robot": [], "operator": []}
-        self._endpoints: dict[str, Any] = {}
 
     def collect(self, side: Side, t_s: float) -> list[Message]:
         # Nothing queued for this side (most phases of most steps): the link delivers
         # nothing, so only what the transport itself holds comes back, as in Link.collect.
         if self._queue[side]:
             return super().collect(side, t_s)
-        ep = self._endpoints.get(side)
-        if ep is None:
-            ep = self._endpoints[side] = self.transport.endpoint(side)
-        return ep.receive()  # type: ignore[no-any-return]
+        return self.transport.endpoint(side).receive()  # type: ignore[no-any-return]
 
     def _submit(self, side: Side, msg: Message, t_s: float, row: int) -> None:
         self.log.delivered_s[row] = t_s
@@ -272,7 +266,8 @@ class _Transfer:
     frames: list[tuple[int, int, str]]  # (can id, data length, role)
     ready_s: float
     remaining_s: float = 0.0  # bus time of the frames not sent yet
-    priority: tuple[float, int] = (0.0, 0)  # the sender's queue order (lowest first)
+    #: the sender's queue order: lowest first, equal ones first in, first out (bisect_right)
+    priority: float = 0.0
     i: int = 0
     failed: bool = False
     timeout_after: bool = False  # the sender waits N_Bs after its last frame, then gives up
@@ -315,14 +310,14 @@ class TimedLink(Link):
             "robot": [],
             "operator": [],
         }
-        self._n = 0
+        self._order = itertools.count()  # ties between arrivals: first delivered first
         self.frames_sent = 0
         self.frames_lost = 0
         self.coalesced = 0  # messages sent again while their copy still waited in the queue
         self._bad = False  # Gilbert-Elliott state
         p, L = settings.loss, settings.burst_length
         self._p_bg = 1.0 / L  # probability to leave the bad state after a frame
-        self._p_gb = 0.0 if p == 0 else p / (L * (1.0 - p))  # ... to enter it
+        self._p_gb = p / (L * (1.0 - p))  # ... to enter it (0.0 when p is 0)
         self._frame_time: dict[int, float] = {}
         self._message_time: dict[int, float] = {}
         self._acks_due: list[tuple[float, int]] = []  # (ready time, can id)
@@ -394,8 +389,7 @@ class TimedLink(Link):
         frames = self.frames_of(side, kind, self.log.nbytes[row])
         self.log.frames[row] = len(frames)
         total = sum(self._time_of(length) for _, length, _ in frames)
-        self._n += 1
-        priority = (0.0, self._n)  # first in, first out
+        tr = _Transfer(row, side, msg, frames, t_s, total)
         if isinstance(msg, PolicyMsg):
             # The operator's queue serves the steps the robot needs first: a segment sent
             # again overtakes segments for later steps. One whose steps are all past goes as
@@ -403,12 +397,11 @@ class TimedLink(Link):
             # so its predictor) waits on its receipt.
             now = math.floor(t_s / self.ts_s + 1e-9)
             expired = msg.k0 + msg.horizon <= now
-            priority = ((now + 0.5) if expired else float(msg.k0), self._n)
-        tr = _Transfer(row, side, msg, frames, t_s, total, priority)
+            tr.priority = (now + 0.5) if expired else float(msg.k0)
         q = self._channels[(side, kind)].queue
         lo = 1 if q and q[0].i > 0 else 0  # a transfer under way is not interrupted
         keys = [x.priority for x in q[lo:]]
-        q.insert(lo + bisect.bisect_right(keys, priority), tr)
+        q.insert(lo + bisect.bisect_right(keys, tr.priority), tr)
 
     def _advance(self, t_s: float) -> None:
         """Run the bus until every frame that starts before ``t_s`` has been sent."""
@@ -424,7 +417,7 @@ class TimedLink(Link):
                 earliest = min(earliest, ready)
                 can_id = tr.frames[tr.i][0]
                 if ready <= now and (best_id is None or can_id < best_id):
-                    best_id, best_tr, best_ack = can_id, tr, -1
+                    best_id, best_tr = can_id, tr  # best_ack is read only for an ack
             for j, (ready, can_id) in enumerate(self._acks_due):
                 earliest = min(earliest, ready)
                 if ready <= now and (best_id is None or can_id < best_id):
@@ -485,8 +478,7 @@ class TimedLink(Link):
         arrive = end + s.latency_s + jitter
         self.log.delivered_s[tr.row] = arrive
         peer = _PEER[tr.side]
-        self._n += 1
-        heapq.heappush(self._arrivals[peer], (arrive, self._n, tr.row, tr.msg))
+        heapq.heappush(self._arrivals[peer], (arrive, next(self._order), tr.row, tr.msg))
         if self._acks:
             self._acks_due.append((end, _ACK_IDS[peer]))
 
