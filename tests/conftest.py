@@ -105,6 +105,18 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     _cheaper_property_tests(items)
     durations = _durations()
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
+    for item in items:  # a mutant that loops fails its first test, not mutmut's timeout
+        if item.get_closest_marker("timeout") is None:
+            cost = durations.get(item.nodeid, 0.0)
+            item.add_marker(pytest.mark.timeout(MUTANT_TEST_TIMEOUT_S + 10 * cost))
+
+
+#: Under a mutant, each test's wall-clock bound: this plus ten times its cost in mutmut's
+#: clean run (call and set-up, below). mutmut's own timeout is for the mutant's whole set of
+#: tests, (their time + 3 s) x 5: 30 to 110 s for a mutant of the CAN transport that makes a
+#: wait endless, most of it spent in the first test. Ten seconds is over 30 times what any
+#: selected test takes on a loaded machine, so a mutant is not killed by a slow core.
+MUTANT_TEST_TIMEOUT_S = 10.0
 
 
 #: A test's cost for the order of a mutant's tests: mutmut's measured duration of its
