@@ -98,11 +98,12 @@ class ReversedKLDivergence(Divergence):
     name = "kl_reversed"
 
     def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
+        # a Gaussian's mean and cov are native float64 already (kl_gaussian converts raw arrays)
         kl, status = kl_gaussian_kernel(
-            np.ascontiguousarray(mu2, dtype=float),
-            np.ascontiguousarray(S2, dtype=float),
-            np.ascontiguousarray(mu1, dtype=float),
-            np.ascontiguousarray(S1, dtype=float),
+            np.ascontiguousarray(mu2),
+            np.ascontiguousarray(S2),
+            np.ascontiguousarray(mu1),
+            np.ascontiguousarray(S1),
         )
         if status == 1:  # the kernel's second argument, here the estimate
             raise _status_error(2)
@@ -125,9 +126,8 @@ class MahalanobisDivergence(Divergence):
     name = "mahalanobis"
 
     def _eval(self, mu1: np.ndarray, S1: np.ndarray, mu2: np.ndarray, S2: np.ndarray) -> float:
-        m2, status = mahalanobis_sq_kernel(
-            np.ascontiguousarray(mu1 - mu2, dtype=float), np.ascontiguousarray(S2, dtype=float)
-        )
+        # a Gaussian's arrays are native float64; mu1 - mu2 is a new contiguous array
+        m2, status = mahalanobis_sq_kernel(mu1 - mu2, np.ascontiguousarray(S2))
         if status:
             raise _status_error(1)
         return float(np.sqrt(m2))
