@@ -47,7 +47,7 @@ def test_an_estimate_message_carries_the_belief_and_back():
     assert msg.step == 9
     np.testing.assert_array_equal(msg.mean, b.mean)
     np.testing.assert_array_equal(msg.cov, b.cov)
-    back = belief_from_msg(msg, 2)
+    back = belief_from_msg(msg)
     assert back.k == 9 and type(back.k) is int
     np.testing.assert_array_equal(back.mean, b.mean)
     np.testing.assert_array_equal(back.cov, b.cov)

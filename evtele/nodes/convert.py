@@ -30,10 +30,8 @@ def estimate_msg(b: Gaussian) -> EstimateMsg:
     return EstimateMsg(step=b.k, mean=np.asarray(b.mean), cov=np.asarray(b.cov))
 
 
-def belief_from_msg(msg: EstimateMsg, n: int) -> Gaussian:
-    return Gaussian(
-        np.asarray(msg.mean, dtype=float), np.asarray(msg.cov, dtype=float), int(msg.step)
-    )
+def belief_from_msg(msg: EstimateMsg) -> Gaussian:
+    return Gaussian(msg.mean, msg.cov, int(msg.step))
 
 
 def belief_from_msg_checked(
@@ -49,9 +47,9 @@ def belief_from_msg_checked(
     if not isinstance(msg, EstimateMsg):
         counters.reject("unexpected_type")
         return None
-    mean = np.asarray(msg.mean, dtype=float)
-    cov = np.asarray(msg.cov, dtype=float)
-    if mean.shape != (n,) or cov.shape != (n, n):
+    # an EstimateMsg holds read-only float64 arrays, mean [nx] and cov [nx, nx]
+    mean, cov = msg.mean, msg.cov
+    if mean.shape != (n,):
         counters.reject("wrong_dimension")
         return None
     if int(msg.step) > k:
@@ -106,8 +104,8 @@ def affine_arrays(policy: Policy) -> tuple[np.ndarray, np.ndarray]:
 def policy_from_wire(msg: PolicyMsg, u_min: np.ndarray, u_max: np.ndarray) -> AffinePolicy:
     return AffinePolicy(
         k0=int(msg.k0),
-        F=np.asarray(msg.F, dtype=float),
-        r=np.asarray(msg.r, dtype=float),
+        F=msg.F,  # float64 already (AffinePolicy keeps a copy)
+        r=msg.r,
         u_min=u_min,
         u_max=u_max,
     )
@@ -134,9 +132,9 @@ def policy_from_msg(
     if not isinstance(msg, PolicyMsg):
         counters.reject("unexpected_type")
         return None
-    F = np.asarray(msg.F, dtype=float)
-    r = np.asarray(msg.r, dtype=float)
-    if F.ndim != 3 or F.shape[1:] != (nu, nx) or r.shape != (F.shape[0], nu) or F.shape[0] < 1:
+    # a PolicyMsg holds read-only float64 arrays, F [M, nu', nx'] and r [M, nu'], M >= 1
+    F, r = msg.F, msg.r
+    if F.shape[1:] != (nu, nx):
         counters.reject("wrong_dimension")
         return None
     if not (np.all(np.isfinite(F)) and np.all(np.isfinite(r))):

@@ -195,7 +195,7 @@ class RobotNode:
             retransmission = bool(self._unconfirmed)
             msg = self.wire_image(estimate_msg(self.p_hat))
             assert isinstance(msg, EstimateMsg)
-            decoded = belief_from_msg(msg, self.p_hat.n)
+            decoded = belief_from_msg(msg)
             self.p_hat = decoded
             self.p_pending = decoded
             self._unconfirmed[k] = decoded
