@@ -609,11 +609,9 @@ def test_in_a_desync_the_resync_estimate_is_repeated_until_acknowledged():
     rn = _robot_node(retransmit_after=4)
     rn._desync_since = 0
     rn._unconfirmed[0] = Gaussian(np.zeros(4), np.eye(4), 0)
-    rn._newest_sent = 0
     sent = [k for k in range(1, 14) if rn.sense(k, np.zeros(2)).gamma]
     assert sent == [4, 8, 12]  # the trigger is quiet, yet the estimate goes again
     rn._desync_since = None
-    rn._newest_sent = 12
     assert not any(rn.sense(k, np.zeros(2)).gamma for k in range(13, 30))  # not otherwise
 
 

@@ -144,8 +144,9 @@ class RobotNode:
         self.timeline = PolicyTimeline(self.nu)  # what the robot ran: the truth
         self.counters = NodeCounters()
         self.desync_events: list[DesyncEvent] = []
-        self._unconfirmed: dict[int, Gaussian] = {}  # step -> estimate sent, no receipt yet
-        self._newest_sent: int | None = None
+        # step -> estimate sent, no receipt yet; a receipt confirms every step up to its own,
+        # so the newest estimate sent is the largest step here while there is any
+        self._unconfirmed: dict[int, Gaussian] = {}
         self._receipts: dict[tuple[int, int], ReceiptMsg] = {}  # (origin, k0) -> its receipt
         self._desync_since: int | None = None
         self._resync_due = False
@@ -177,7 +178,7 @@ class RobotNode:
         gamma, d = self.trigger.decide(self.p_hat, self.p_check)
         if gamma and self._unconfirmed and not self._resync_due:
             # Wait for the receipt while the estimate in flight still describes p_hat.
-            waited = k - (self._newest_sent if self._newest_sent is not None else k)
+            waited = k - max(self._unconfirmed)
             if (
                 waited < self.retransmit_after
                 and not self.trigger.decide(self.p_hat, self.p_pending)[0]
@@ -188,7 +189,7 @@ class RobotNode:
             self._resync_due = False
         elif self._desync_since is not None and self._unconfirmed and not gamma:
             # the resync estimate is repeated until a receipt comes (PROTOCOL.md section 16)
-            waited = k - (self._newest_sent if self._newest_sent is not None else k)
+            waited = k - max(self._unconfirmed)
             gamma = waited >= self.retransmit_after
         retransmission = False
         if gamma:
@@ -199,7 +200,6 @@ class RobotNode:
             self.p_hat = decoded
             self.p_pending = decoded
             self._unconfirmed[k] = decoded
-            self._newest_sent = k
             self.counters.sent += 1
             if retransmission:
                 self.counters.retransmissions += 1
@@ -344,7 +344,8 @@ class RobotNode:
         """
         ends = {s.k0 + s.policy.horizon: s for s in self.timeline.segments_of(origin)}
         start = k0
-        while (prev := ends.get(start)) is not None and prev.k_sw == prev.k0 < start:
+        # prev ends at start (horizon >= 1), so it starts before it
+        while (prev := ends.get(start)) is not None and prev.k_sw == prev.k0:
             if k0 - prev.k0 > 0xFFFF:
                 break
             start = prev.k0
@@ -369,11 +370,9 @@ class RobotNode:
         self.p_check = repropagate(self.predictor, base, k, self.timeline, visit=visit)
         if not self._unconfirmed:
             self.p_pending = self.p_check
+        # not seen: the operator adopted it at a step the robot has not reached (cannot
+        # happen with one clock), a disagreement
         agrees = bool(seen) and belief_digest(seen[0].mean, seen[0].cov) == msg.ref
-        if not seen:
-            # the operator adopted it at a step the robot has not reached: cannot happen
-            # with one clock; treat it as a disagreement
-            agrees = False
         if agrees:
             if self._desync_since is not None:
                 self.desync_events.append(DesyncEvent("robot", self._desync_since, k))
