@@ -25,6 +25,8 @@ can evaluate.
 from __future__ import annotations
 
 import bisect
+import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -60,8 +62,9 @@ class _Origin:
         self.keys.insert(i, (seg.k_sw, seg.k0))
         self.segs.insert(i, seg)
         if self._best is not None and i == len(self.segs) - 1:
-            prev = self._best[-1] if self._best else 0
-            self._best.append(i if not self._best or seg.k0 >= self.segs[prev].k0 else prev)
+            # _best is only ever built by at(), for at least one segment: never empty
+            prev = self._best[-1]
+            self._best.append(i if seg.k0 >= self.segs[prev].k0 else prev)
         else:
             self._best = None
 
@@ -78,7 +81,7 @@ class _Origin:
         return self.keys[0][0]
 
     def at(self, k: int) -> Segment | None:
-        i = bisect.bisect_right(self.keys, (k, 1 << 62)) - 1
+        i = bisect.bisect_right(self.keys, (k, math.inf)) - 1  # after every (k, k0)
         if i < 0:
             return None
         if self._best is None:
@@ -98,8 +101,6 @@ class PolicyTimeline:
         self.nu = int(nu)
         self._origins: dict[int, _Origin] = {}
         self._order: list[int] = []  # origins, newest first
-        self._zero = np.zeros(self.nu)
-        self._zero.setflags(write=False)
         self.last: Segment | None = None  # the segment added last
         #: bumped by every change of the record (add, correct): a key for callers' memos
         self.version = 0
@@ -152,7 +153,7 @@ class PolicyTimeline:
         """``pi~(k, x)``, or zero torque where no segment is in force."""
         seg = self.segment_at(k)
         if seg is None:
-            return self._zero.copy()
+            return np.zeros(self.nu)
         return seg.policy(k, x)
 
     def add(self, origin: int, k0: int, k_sw: int, policy: Policy) -> Segment:
@@ -241,7 +242,7 @@ class TimelinePolicy(Policy):
     def affine_rows(self, k: int, n: int, nx: int, F_out: np.ndarray, r_out: np.ndarray) -> None:
         # split [k, k + n) where the segment in force may change; fill each piece at once
         cuts = [k, *self.timeline.switch_steps(k, k + n), k + n]
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             seg = self.timeline.segment_at(a)
             i, j = a - k, b - k
             if seg is None:
