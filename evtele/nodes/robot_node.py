@@ -176,19 +176,19 @@ class RobotNode:
         self._take(k, inbox, out)
         self.p_hat = self.estimator.update(self.p_hat, y)
         gamma, d = self.trigger.decide(self.p_hat, self.p_check)
-        if gamma and self._unconfirmed and not self._resync_due:
-            # Wait for the receipt while the estimate in flight still describes p_hat.
-            waited = k - max(self._unconfirmed)
-            if (
-                waited < self.retransmit_after
-                and not self.trigger.decide(self.p_hat, self.p_pending)[0]
-            ):
-                gamma = False
-        if self._resync_due:
+        if self._resync_due:  # a receipt disagreed: the estimate goes at once
             gamma = True
             self._resync_due = False
-        elif self._desync_since is not None and self._unconfirmed and not gamma:
-            # the resync estimate is repeated until a receipt comes (PROTOCOL.md section 16)
+        elif gamma and self._unconfirmed:
+            # Wait for the receipt while the estimate in flight still describes p_hat.
+            waited = k - max(self._unconfirmed)
+            gamma = (
+                waited >= self.retransmit_after
+                or self.trigger.decide(self.p_hat, self.p_pending)[0]
+            )
+        elif self._desync_since is not None and self._unconfirmed:
+            # (the trigger is quiet) the resync estimate is repeated until a receipt comes
+            # (PROTOCOL.md section 16)
             waited = k - max(self._unconfirmed)
             gamma = waited >= self.retransmit_after
         retransmission = False
