@@ -45,7 +45,10 @@ __all__ = ["CanTransport", "CanEndpoint", "read_can_log", "read_can_log_entries"
 
 _log = logging.getLogger(__name__)
 _ISOTP_LOGGER = f"{__name__}.isotp"
-_NOTIFIER_TIMEOUT_S = 0.05  # how long a notifier thread blocks in recv (bounds close())
+# how long a reader thread (a notifier's, an ISO-TP stack's relay) blocks in one read: only
+# how soon it sees close(); frames wake it at once
+_READ_TIMEOUT_S = 0.01
+_MONITOR_QUIET_S = 0.1  # SocketCAN: no frame for this long means the monitor has read them all
 _SETTLE_S = 0.05  # virtual bus: all frames processed for this long, with no new one, is idle
 _QUIET_S = 0.25  # link idle this long, with nothing half-done, means nothing more will arrive
 
@@ -120,7 +123,7 @@ def _wait_for_item(q: queue.Queue[Any], timeout: float) -> None:
 
 
 def _in_parallel(calls: list[Callable[[], object]]) -> None:
-    """Run ``calls`` in threads and wait: each stop() joins threads that poll every 50 ms."""
+    """Run ``calls`` in threads and wait: each stop() joins threads that block in a read."""
     threads = [threading.Thread(target=call, daemon=True) for call in calls]
     for thread in threads:
         thread.start()
@@ -142,7 +145,7 @@ class CanEndpoint(Endpoint):
         self._ack_tx_id = _ACK_ID[self.receives]
         self.bus = transport._open_bus()
         try:
-            self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=_NOTIFIER_TIMEOUT_S)
+            self.notifier = can.Notifier(self.bus, [self._on_frame], timeout=_READ_TIMEOUT_S)
             tx_data, tx_fc = _SENDER_ADDR[self.sends]
             rx_data, rx_fc = _SENDER_ADDR[self.receives]
             self._tx_stack = self._make_stack(txid=tx_data, rxid=tx_fc)
@@ -170,6 +173,7 @@ class CanEndpoint(Endpoint):
             address=address,
             error_handler=self._on_isotp_error,
             params=self._can._isotp_params(),
+            read_timeout=_READ_TIMEOUT_S,
         )
 
     @property
@@ -245,25 +249,17 @@ class CanEndpoint(Endpoint):
     def _on_isotp_error(self, error: Exception) -> None:
         self._transport.rejections.add(_ISOTP_REASONS.get(type(error).__name__, "isotp_other"))
 
-    def _busy(self) -> bool:
-        return (
-            self._tx_stack.transmitting()
-            or self._rcpt_tx_stack.transmitting()
-            or self._rx_stack.is_rx_active()
-            or self._rx_stack.available()
-            or self._rcpt_rx_stack.is_rx_active()
-            or self._rcpt_rx_stack.available()
-        )
-
     def _close(self) -> None:
         self._stop.set()
-        _in_parallel([s.stop for s in self._stacks])
+        # the stacks and the notifier each wait out one read of their threads: all at once
+        stops: list[Callable[[], object]] = [s.stop for s in self._stacks]
+        notifier = getattr(self, "notifier", None)
+        if notifier is not None:
+            stops.append(lambda: notifier.stop(timeout=1.0))
+        _in_parallel(stops)
         thread = getattr(self, "_rx_thread", None)
         if thread is not None:
             thread.join(timeout=1.0)
-        notifier = getattr(self, "notifier", None)
-        if notifier is not None:
-            notifier.stop(timeout=1.0)
         self.bus.shutdown()
 
 
@@ -281,11 +277,13 @@ class _BusMonitor:
         }
         self._frame_time: dict[tuple[int, bool, bool], float] = {}
         self.last_frame = time.monotonic()
+        self.frames_seen = 0  # logged and counted (written by the notifier thread only)
         self.bus = transport._open_bus()
         try:
             self.writer = can.Logger(str(log_path))
+            # the writer first: a frame counted in frames_seen is in the log
             self.notifier = can.Notifier(
-                self.bus, [self._on_frame, self.writer], timeout=_NOTIFIER_TIMEOUT_S
+                self.bus, [self.writer, self._on_frame], timeout=_READ_TIMEOUT_S
             )
         except Exception:
             self.bus.shutdown()
@@ -308,15 +306,20 @@ class _BusMonitor:
             totals[1] += duration
         if link is None:
             self._transport.rejections.add("unknown_id")
+        self.frames_seen += 1
 
     def totals(self) -> dict[str, tuple[int, float]]:
         with self._lock:
             return {k: (int(v[0]), float(v[1])) for k, v in self._totals.items()}
 
     def drained(self) -> bool:
+        """Every frame on the channel so far is logged and counted."""
         queue = getattr(self.bus, "queue", None)  # the virtual bus exposes its receive queue
-        backlog = queue.qsize() if queue is not None else 0
-        return backlog == 0 and time.monotonic() - self.last_frame > 2 * _NOTIFIER_TIMEOUT_S
+        if queue is not None:
+            # frames put in the queue (nothing takes them out with task_done()) against those
+            # handled: exact, where an empty queue leaves out the frame a notifier holds
+            return queue.unfinished_tasks == self.frames_seen
+        return time.monotonic() - self.last_frame > _MONITOR_QUIET_S
 
     def flush(self) -> None:
         file = getattr(self.writer, "file", None)
@@ -471,7 +474,7 @@ class CanTransport(Transport):
             and not self._monitor.drained()
             and time.monotonic() < deadline
         ):
-            time.sleep(0.01)
+            time.sleep(0.001)
 
     def _link_idle(self) -> bool:
         # Called repeatedly by sync(). Idle once no endpoint is sending, every frame on the
