@@ -275,12 +275,13 @@ class _BusMonitor:
             "ctrl": [0, 0.0],
             "other": [0, 0.0],
         }
-        self._frame_time: dict[tuple[int, bool, bool], float] = {}
         self.last_frame = time.monotonic()
         self.frames_seen = 0  # logged and counted (written by the notifier thread only)
         self.bus = transport._open_bus()
         try:
-            self.writer = can.Logger(str(log_path))
+            # the candump format whatever the file is called (can.Logger would pick a format by
+            # the suffix, reading every installed package's entry points at each call: 30 ms)
+            self.writer = can.CanutilsLogWriter(log_path)
             # the writer first: a frame counted in frames_seen is in the log
             self.notifier = can.Notifier(
                 self.bus, [self.writer, self._on_frame], timeout=_READ_TIMEOUT_S
@@ -294,12 +295,8 @@ class _BusMonitor:
         link = (
             None if msg.is_extended_id or msg.is_error_frame else ids.link_of_id(msg.arbitration_id)
         )
-        key = (len(msg.data), bool(msg.is_fd), bool(msg.bitrate_switch))
-        duration = self._frame_time.get(key)
-        if duration is None:
-            n = min(len(msg.data), 64 if msg.is_fd else 8)
-            duration = self._timing.frame_time_s(n, fd=msg.is_fd, brs=msg.bitrate_switch)
-            self._frame_time[key] = duration
+        n = min(len(msg.data), 64 if msg.is_fd else 8)
+        duration = self._timing.frame_time_s(n, fd=msg.is_fd, brs=msg.bitrate_switch)
         with self._lock:
             totals = self._totals[link or "other"]
             totals[0] += 1
@@ -322,9 +319,8 @@ class _BusMonitor:
         return time.monotonic() - self.last_frame > _MONITOR_QUIET_S
 
     def flush(self) -> None:
-        file = getattr(self.writer, "file", None)
-        if file is not None and not file.closed:
-            file.flush()
+        if not self.writer.file.closed:
+            self.writer.file.flush()
 
     def close(self) -> None:
         self.notifier.stop(timeout=1.0)  # stops (and closes) the log writer too
