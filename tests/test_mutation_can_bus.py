@@ -8,6 +8,7 @@ candump log, the transport's frame totals and its rejections. Short timeouts; no
 from __future__ import annotations
 
 import re
+import threading
 import time
 from collections.abc import Callable
 
@@ -19,6 +20,7 @@ from evtele.errors import TransportError
 from evtele.transport import create_transport, ids
 from evtele.transport.can import CanTransport, read_can_log
 from evtele.transport.segmentation import PAD_BYTE, IsoTpProfile
+from evtele.transport.timing import CanBitTiming
 from evtele.wire import Codec, EstimateMsg, MsgType, ReceiptMsg, ReceiptStatus
 
 _LINE = re.compile(r"^\(\d+\.\d+\) (\S+) ([0-9A-F]{3,8})#(#[0-9A-F])?([0-9A-F]*) [RT]$")
@@ -284,3 +286,110 @@ def test_a_live_log_is_written_under_folders_that_do_not_exist_yet(tmp_path):
         link.sync(timeout_s=10)
         assert link.write_artifacts(live.parent) == [live]
     assert read_can_log(live) == [sent]
+
+
+# ------------------------------------------------- close, failures inside the threads, sync
+def test_close_stops_every_thread_the_transport_started():
+    before = set(threading.enumerate())
+    with _open(fd=True) as link:
+        sent = link.endpoint("robot").send(_estimate(8))
+        link.sync(timeout_s=10)
+        assert link.endpoint("operator").receive() == [sent]
+        assert [t for t in threading.enumerate() if t not in before]  # it runs threads
+    assert [t.name for t in threading.enumerate() if t not in before and t.is_alive()] == []
+
+
+def _fail_once(real: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    calls = []
+
+    def handler(data: bytes) -> None:
+        calls.append(data)
+        if len(calls) == 1:
+            raise RuntimeError("a bug in the handler")
+        real(data)
+
+    return handler
+
+
+def test_a_payload_that_breaks_its_decoder_is_counted_and_the_next_one_arrives(monkeypatch, caplog):
+    with _open() as link:
+        operator = link.endpoint("operator")
+        monkeypatch.setattr(operator, "_on_payload", _fail_once(operator._on_payload))
+        link.endpoint("robot").send(_estimate(2, step=0))
+        link.sync(timeout_s=10)  # never acknowledged: lost
+        second = link.endpoint("robot").send(_estimate(2, step=1))
+        link.sync(timeout_s=10)
+        assert operator.receive() == [second]  # the receive thread lived on
+        assert link.rejections.by_reason() == {"internal_error": 1, "lost": 1}
+    (record,) = [r for r in caplog.records if r.name == "evtele.transport.can"]
+    assert record.exc_info is not None and record.exc_info[0] is RuntimeError
+    assert "operator" in record.getMessage() and "payload" in record.getMessage()
+
+
+def test_an_ack_that_breaks_its_handler_is_counted_and_the_next_one_is_taken(monkeypatch, caplog):
+    with _open() as link:
+        robot = link.endpoint("robot")
+        monkeypatch.setattr(robot, "_on_ack_bytes", _fail_once(robot._on_ack_bytes))
+        robot.send(_estimate(2, step=0))
+        link.sync(timeout_s=10)  # delivered, its ack not taken
+        robot.send(_estimate(2, step=1))
+        link.sync(timeout_s=10)  # the notifier thread lived on: this ack is taken
+        assert len(link.endpoint("operator").receive()) == 2
+        assert link.rejections.by_reason() == {"ack_lost": 1, "internal_error": 1}
+    (record,) = [r for r in caplog.records if r.name == "evtele.transport.can"]
+    assert record.exc_info is not None and record.exc_info[0] is RuntimeError
+    assert "robot" in record.getMessage() and "ack" in record.getMessage()
+
+
+def test_sync_waits_while_a_sender_waits_for_flow_control():
+    with _open(isotp_timeout_s=0.2) as link:
+        link.endpoint("operator")._rx_stack.stop()  # type: ignore[attr-defined]  # never answers
+        link.endpoint("robot").send(_estimate(2))  # a first frame, then a wait for its FC
+        link.sync(timeout_s=10)
+        # the sender gave up at its flow-control timeout before sync called the message lost
+        assert link.rejections.by_reason() == {"isotp_fc_timeout": 1, "lost": 1}
+
+
+def test_sync_waits_for_a_payload_that_is_being_decoded(monkeypatch):
+    with _open() as link:
+        operator = link.endpoint("operator")
+        real = operator._on_payload
+
+        def slow(data: bytes) -> None:
+            time.sleep(0.15)  # longer than sync's settling time; the receive thread holds it
+            real(data)
+
+        monkeypatch.setattr(operator, "_on_payload", slow)
+        sent = link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=10)
+        assert link.rejections.by_reason() == {}
+        assert operator.receive() == [sent]
+
+
+def test_sync_gives_up_at_its_timeout_on_a_payload_nothing_takes_and_counts_it_once():
+    with _open() as link:
+        operator = link.endpoint("operator")
+        operator._stop.set()  # its receive thread ends; the completed payload waits in its stack
+        operator._rx_thread.join(timeout=5)
+        link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=0.15)
+        assert link.rejections.by_reason() == {"sync_timeout": 1}  # not lost: it is there
+        link.sync(timeout_s=0.05)
+        assert link.rejections.by_reason() == {"sync_timeout": 1}
+
+
+def test_the_bus_settings_reach_the_link_model_and_the_codec():
+    settings = {
+        "bitrate": 250_000,
+        "data_bitrate": 4_000_000,
+        "brs": False,
+        "stuffing": "none",
+        "ifs_bits": 11,
+    }
+    with _open(fd=True, float_format="float64", max_message_bytes=4096, **settings) as link:
+        assert link.link_model.timing == CanBitTiming(fd=True, **settings)  # type: ignore[arg-type]
+        assert link.float_format == "float64" and link.max_message_bytes == 4096
+        sent = link.endpoint("robot").send(_estimate(2))
+        assert sent.mean.dtype == np.float64
+        with pytest.raises(TransportError, match="max_message_bytes=4096"):
+            link.endpoint("robot").send(_estimate(40))
