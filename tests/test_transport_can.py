@@ -156,7 +156,7 @@ def test_bad_input_is_rejected_and_valid_traffic_still_gets_through(link: CanTra
         assert _wait_for(lambda r=reason, b=before: link.rejections.by_reason().get(r, 0) > b), (
             reason
         )
-        assert link.wait_quiet()
+        assert link.wait_quiet(quiet_s=0.02)  # what the injection caused came within ms
         _exchange(link, rng)
     # a replay of the last accepted estimate is a duplicate: not delivered again, acked again
     sent_est = link.endpoint("robot").send(_estimate(rng))
@@ -166,7 +166,7 @@ def test_bad_input_is_rejected_and_valid_traffic_still_gets_through(link: CanTra
     before = link.rejections.by_reason().get("duplicate", 0)
     _inject(link, transfer(replay))
     assert _wait_for(lambda: link.rejections.by_reason().get("duplicate", 0) > before)
-    assert link.wait_quiet()
+    assert link.wait_quiet(quiet_s=0.02)
     assert link.endpoint("operator").receive() == []
     stats = link.stats()
     assert stats["rejected"] == sum(stats["rejected_by_reason"].values()) >= len(cases)
