@@ -393,3 +393,22 @@ def test_the_bus_settings_reach_the_link_model_and_the_codec():
         assert sent.mean.dtype == np.float64
         with pytest.raises(TransportError, match="max_message_bytes=4096"):
             link.endpoint("robot").send(_estimate(40))
+
+
+@pytest.mark.parametrize("kind", ["remote", "error"])
+def test_a_remote_or_error_frame_on_a_link_id_leaves_no_stack_behind(monkeypatch, kind):
+    # can-isotp ignores both; a stack that counted one as given would look behind for good
+    # and sync would wait its whole timeout for a message that is lost
+    with _open() as link:
+        monkeypatch.setattr(link.endpoint("operator"), "_on_payload", lambda data: None)
+        bus = can.Bus(interface="virtual", channel=link.channel, ignore_config=True)
+        try:
+            frame = can.Message(arbitration_id=ids.EST_DATA, is_extended_id=False, dlc=8)
+            frame.is_remote_frame, frame.is_error_frame = kind == "remote", kind == "error"
+            bus.send(frame)
+        finally:
+            bus.shutdown()
+        link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=2)
+        assert link.rejections.by_reason().get("lost") == 1
+        assert "sync_timeout" not in link.rejections.by_reason()
