@@ -289,14 +289,19 @@ def test_a_live_log_is_written_under_folders_that_do_not_exist_yet(tmp_path):
 
 
 # ------------------------------------------------- close, failures inside the threads, sync
-def test_close_stops_every_thread_the_transport_started():
+def test_close_stops_every_thread_the_transport_started(monkeypatch):
+    died: list[object] = []  # threads that ended on an exception (a read on a closed bus)
+    monkeypatch.setattr(threading, "excepthook", died.append)
     before = set(threading.enumerate())
     with _open(fd=True) as link:
         sent = link.endpoint("robot").send(_estimate(8))
         link.sync(timeout_s=10)
         assert link.endpoint("operator").receive() == [sent]
         assert [t for t in threading.enumerate() if t not in before]  # it runs threads
-    assert [t.name for t in threading.enumerate() if t not in before and t.is_alive()] == []
+    ours = [t for t in threading.enumerate() if t not in before]
+    assert [t.name for t in ours if t.is_alive()] == []
+    _wait_for(lambda: not any(t.is_alive() for t in threading.enumerate() if t not in before))
+    assert died == []
 
 
 def _fail_once(real: Callable[[bytes], None]) -> Callable[[bytes], None]:
