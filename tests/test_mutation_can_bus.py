@@ -347,7 +347,7 @@ def test_an_ack_that_breaks_its_handler_is_counted_and_the_next_one_is_taken(mon
 
 
 def test_sync_waits_while_a_sender_waits_for_flow_control():
-    with _open(isotp_timeout_s=0.2) as link:
+    with _open(isotp_timeout_s=0.1) as link:
         link.endpoint("operator")._rx_stack.stop()  # type: ignore[attr-defined]  # never answers
         link.endpoint("robot").send(_estimate(2))  # a first frame, then a wait for its FC
         link.sync(timeout_s=10)
@@ -361,7 +361,7 @@ def test_sync_waits_for_a_payload_that_is_being_decoded(monkeypatch):
         real = operator._on_payload
 
         def slow(data: bytes) -> None:
-            time.sleep(0.15)  # longer than sync's settling time; the receive thread holds it
+            time.sleep(0.1)  # longer than sync's settling time; the receive thread holds it
             real(data)
 
         monkeypatch.setattr(operator, "_on_payload", slow)
@@ -377,7 +377,7 @@ def test_sync_gives_up_at_its_timeout_on_a_payload_nothing_takes_and_counts_it_o
         operator._stop.set()  # its receive thread ends; the completed payload waits in its stack
         operator._rx_thread.join(timeout=5)
         link.endpoint("robot").send(_estimate(2))
-        link.sync(timeout_s=0.15)
+        link.sync(timeout_s=0.1)
         assert link.rejections.by_reason() == {"sync_timeout": 1}  # not lost: it is there
         link.sync(timeout_s=0.05)
         assert link.rejections.by_reason() == {"sync_timeout": 1}
