@@ -417,3 +417,13 @@ def test_a_remote_or_error_frame_on_a_link_id_leaves_no_stack_behind(monkeypatch
         link.sync(timeout_s=2)
         assert link.rejections.by_reason().get("lost") == 1
         assert "sync_timeout" not in link.rejections.by_reason()
+
+
+def test_stats_counts_every_frame_already_put_on_the_bus():
+    # a burst from another node: stats() right after it waits until the monitor has
+    # counted (and logged) all of it
+    with _open() as link:
+        _inject(link, [(0x7FF, bytes([k % 256]) * 8) for k in range(300)])
+        stats = link.stats()
+        assert stats["frames_other"] == 300
+        assert stats["rejected_by_reason"] == {"unknown_id": 300}
