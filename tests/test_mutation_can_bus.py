@@ -371,16 +371,25 @@ def test_sync_waits_for_a_payload_that_is_being_decoded(monkeypatch):
         assert operator.receive() == [sent]
 
 
-def test_sync_gives_up_at_its_timeout_on_a_payload_nothing_takes_and_counts_it_once():
+def test_sync_gives_up_at_its_timeout_on_payloads_nothing_takes_and_counts_them_once():
     with _open() as link:
         operator = link.endpoint("operator")
         operator._stop.set()  # its receive thread ends; the completed payload waits in its stack
         operator._rx_thread.join(timeout=5)
         link.endpoint("robot").send(_estimate(2))
+        link.endpoint("robot").send(_estimate(2, step=1))
         link.sync(timeout_s=0.1)
-        assert link.rejections.by_reason() == {"sync_timeout": 1}  # not lost: it is there
+        assert link.rejections.by_reason() == {"sync_timeout": 2}  # not lost: they are there
         link.sync(timeout_s=0.05)
-        assert link.rejections.by_reason() == {"sync_timeout": 1}
+        assert link.rejections.by_reason() == {"sync_timeout": 2}
+
+
+def test_sync_with_a_timeout_under_a_second_still_waits_for_a_message_on_its_way():
+    with _open() as link:
+        sent = link.endpoint("robot").send(_estimate(2))
+        link.sync(timeout_s=0.9)  # the exchange takes milliseconds
+        assert link.rejections.by_reason() == {}
+        assert link.endpoint("operator").receive() == [sent]
 
 
 def test_the_bus_settings_reach_the_link_model_and_the_codec():
