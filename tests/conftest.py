@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -31,6 +32,12 @@ def pytest_configure(config: pytest.Config) -> None:
     ``pytest_pycollect_makeitem`` builds no others. Which tests run is unchanged."""
     if not os.environ.get("MUTANT_UNDER_TEST", "").startswith("evtele."):
         return
+    # A mutant that breaks a transport's close(), or is stopped at its timeout, leaves its
+    # temporary folders behind (a whole run left about 700 CAN log folders in /tmp): they go
+    # to mutants/tmp instead, which the next `make mutation` removes with mutants/.
+    tmp = Path("tmp").resolve()  # mutmut runs a mutant's tests in mutants/
+    tmp.mkdir(exist_ok=True)
+    tempfile.tempdir = str(tmp)
     args = list(config.args)
     if not args or any("::" not in arg for arg in args):
         return  # a whole file named: pytest's own collection
