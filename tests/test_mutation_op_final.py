@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from linear_fixtures import double_integrator_setup
 
 from evtele.control.policies import AffinePolicy, LQRPolicy
 from evtele.nodes.convert import estimate_msg, policy_from_wire, policy_msg
@@ -31,7 +32,6 @@ from evtele.nodes.timeline import repropagate
 from evtele.policy_codec import PolicySelector, make_encoding
 from evtele.robot import SHIPPED_ROBOTS_DIR
 from evtele.sim.episode import build_setup
-from evtele.sim.linear import build_linear_setup, double_integrator
 from evtele.sim.task import load_task
 from evtele.transport.link import LinkSettings
 from evtele.triggers import ControlTrigger
@@ -121,29 +121,10 @@ def test_a_rebuild_propagates_from_the_changed_step_with_the_beliefs_kept_since_
     np.testing.assert_array_equal(op.p_check.cov, want.cov)
 
 
-def _linear(link: LinkSettings | None):
-    return build_linear_setup(
-        double_integrator(0.01),
-        x0=np.array([1.0, 0.0]),
-        x_goal=np.zeros(2),
-        n_steps=40,
-        replan_every=20,
-        process_std=1e-3,
-        measurement_std=0.01,
-        C=np.array([[1.0, 0.0]]),
-        Q_lqr=np.diag([10.0, 1.0]),
-        R_lqr=np.array([[0.1]]),
-        delta_est=1.0,
-        delta_ctrl=1e-6,
-        seed=0,
-        link=link,
-    )
-
-
 def test_with_a_linear_predictor_a_late_switch_found_after_it_is_a_desync():
     """The KF's covariance does not depend on the inputs: the rebuilt predictor has the
     same covariance and another mean, and that is a desync from the policy's k0 to now."""
-    op = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    op = double_integrator_setup(LinkSettings("timed", latency_s=0.02)).operator
     st = op.step(0, decide=True)
     (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]
     k0 = msg.k0
@@ -186,7 +167,7 @@ def test_a_constant_gain_controller_sends_a_compact_policy_over_a_timed_link(enc
     """An LQR controller has no solver result (no nominal states to encode around): its
     one-row policy goes in the chosen encoding, from when it can arrive, and the decision
     reports no iterations."""
-    o = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    o = double_integrator_setup(LinkSettings("timed", latency_s=0.02)).operator
     assert not hasattr(o.controller, "last_result")
     op = _rebuilt(o, policy_selector=PolicySelector(encoding))
     st = op.step(0, decide=True)
@@ -232,7 +213,7 @@ def _sends(op: OperatorNode, n_steps: int) -> dict[int, list[int]]:
 def test_a_link_that_delivers_within_the_step_takes_the_policy_at_once(arm, linear):
     """Sizes known and a lead of 0 steps: the policy takes effect at the decision's step,
     as one message (the whole horizon, or the one row of a constant gain)."""
-    o = _linear(LinkSettings("timed", latency_s=0.02)).operator if linear else arm
+    o = double_integrator_setup(LinkSettings("timed", latency_s=0.02)).operator if linear else arm
     op = _rebuilt(o, encoded_size=o.encoded_size, lead_steps=lambda k, n: 0)
     st = op.step(0, decide=True)
     assert st.decision.k_valid == 0
@@ -327,7 +308,7 @@ def test_a_segment_whose_last_step_is_the_current_one_is_past():
 def test_a_one_row_policy_on_a_one_step_segmented_link_waits_for_its_own_bytes():
     """A constant-gain policy on a link of one-step segments goes as one segment: its
     lead is that of its own bytes (the stream has one segment), then the retry margin."""
-    o = _linear(LinkSettings("timed", latency_s=0.02)).operator
+    o = double_integrator_setup(LinkSettings("timed", latency_s=0.02)).operator
     op = _rebuilt(o, segment_steps=1, lead_steps=lambda k, n: n // 10)
     st = op.step(0, decide=True)
     (msg,) = [m for m in st.outbox if isinstance(m, PolicyMsg)]

@@ -13,41 +13,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from linear_fixtures import double_integrator_setup
 
 from evtele.control.policies import AffinePolicy
 from evtele.nodes.convert import policy_msg
 from evtele.policy_codec import make_encoding
 from evtele.robot import SHIPPED_ROBOTS_DIR
 from evtele.sim.episode import build_setup
-from evtele.sim.linear import build_linear_setup, double_integrator
 from evtele.sim.task import load_task
 from evtele.transport.link import LinkSettings
 from evtele.wire import PolicyMsg
 
 
-def _setup(link: LinkSettings | None):
-    return build_linear_setup(
-        double_integrator(0.01),
-        x0=np.array([1.0, 0.0]),
-        x_goal=np.zeros(2),
-        n_steps=40,
-        replan_every=20,
-        process_std=1e-3,
-        measurement_std=0.01,
-        C=np.array([[1.0, 0.0]]),
-        Q_lqr=np.diag([10.0, 1.0]),
-        R_lqr=np.array([[0.1]]),
-        delta_est=1.0,
-        delta_ctrl=1e-6,
-        seed=0,
-        link=link,
-    )
-
-
 @pytest.mark.parametrize("latency_s", [None, 0.02, 0.05])
 def test_a_constant_gain_policy_goes_as_one_message_from_when_it_can_arrive(latency_s):
     link = None if latency_s is None else LinkSettings("timed", latency_s=latency_s)
-    s = _setup(link)
+    s = double_integrator_setup(link)
     op = s.operator
     st = op.step(0, (), decide=True)
     dec = st.decision
@@ -69,7 +50,7 @@ def test_a_constant_gain_policy_goes_as_one_message_from_when_it_can_arrive(late
 
 
 def test_a_linear_operators_decisions_are_not_failed_replans_and_report_no_iterations():
-    op = _setup(LinkSettings("timed", latency_s=0.02)).operator
+    op = double_integrator_setup(LinkSettings("timed", latency_s=0.02)).operator
     first = op.step(0, (), decide=True).decision
     for k in range(1, 20):
         op.step(k)
