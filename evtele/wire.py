@@ -624,7 +624,7 @@ class Codec:
         min_size = (HEADER_SIZE if msg_type == MsgType.ESTIMATE else _POLICY_HEADER_SIZE) + CRC_SIZE
         if n < min_size:
             raise WireFormatError(
-                f"{n} bytes is shorter than a {msg_type.name} header", reason="truncated"
+                f"{n} bytes is shorter than the {msg_type.name} header", reason="truncated"
             )
         _, _, seq, flags, nx, nu, reserved, step = _HEADER.unpack_from(data)
         if msg_type == MsgType.POLICY and reserved:  # byte 7 of a POLICY: its encoding id
