@@ -8,31 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from linear_fixtures import double_integrator_setup
 
 from evtele.control import LQRController
 from evtele.estimation import KalmanFilter
 from evtele.nodes import OperatorNode, RobotNode
 from evtele.sim.episode import run_closed_loop
-from evtele.sim.linear import build_linear_setup, double_integrator
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "linear_double_integrator.py"
 
 
 def _setup(seed, delta_est, delta_ctrl=1e-6, steps=600):
-    return build_linear_setup(
-        double_integrator(0.01),
-        x0=np.array([1.0, 0.0]),
-        x_goal=np.zeros(2),
-        n_steps=steps,
-        replan_every=100,
-        process_std=1e-3,
-        measurement_std=0.01,
-        C=np.array([[1.0, 0.0]]),
-        Q_lqr=np.diag([10.0, 1.0]),
-        R_lqr=np.array([[0.1]]),
-        delta_est=delta_est,
-        delta_ctrl=delta_ctrl,
-        seed=seed,
+    return double_integrator_setup(
+        n_steps=steps, replan_every=100, delta_est=delta_est, delta_ctrl=delta_ctrl, seed=seed
     )
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from linear_fixtures import double_integrator_setup
 
 from evtele.cli import main
 from evtele.errors import ConfigError
@@ -416,23 +417,11 @@ def test_a_segment_held_past_its_end_keeps_its_last_row_for_the_gap_then_the_wat
 
 
 def test_kf_lqr_double_integrator_runs_unchanged_on_the_timed_link():
-    from evtele.sim.linear import build_linear_setup, double_integrator
-
-    setup = build_linear_setup(
-        double_integrator(0.01),
-        x0=np.array([1.0, 0.0]),
-        x_goal=np.zeros(2),
+    setup = double_integrator_setup(
+        LinkSettings("timed", latency_s=0.02, loss=0.05, seed=2),
         n_steps=600,
         replan_every=100,
-        process_std=1e-3,
-        measurement_std=0.01,
-        C=np.array([[1.0, 0.0]]),
-        Q_lqr=np.diag([10.0, 1.0]),
-        R_lqr=np.array([[0.1]]),
-        delta_est=1.0,
-        delta_ctrl=1e-6,
         seed=2,
-        link=LinkSettings("timed", latency_s=0.02, loss=0.05, seed=2),
     )
     s = run_closed_loop(setup).summary
     assert s["n_est"] > 0 and s["n_ctrl"] >= 1

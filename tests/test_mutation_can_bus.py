@@ -15,6 +15,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 import pytest
+from can_fixtures import wait_for
 
 from evtele.errors import TransportError
 from evtele.transport import create_transport, ids
@@ -63,15 +64,6 @@ def _inject(
             bus.send(msg)
     finally:
         bus.shutdown()
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.mark.parametrize(
@@ -153,7 +145,7 @@ def test_frames_outside_both_links_are_counted_apart_and_rejected():
         _inject(link, [(0x7FF, bytes(3)), (0x200, bytes(8))])
         # protocol ids, extended: neither a transfer nor an ack to the robot
         _inject(link, [(ids.EST_DATA, bytes(8)), (ids.EST_ACK, bytes(8))], extended=True)
-        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 4)
+        assert wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 4)
         stats = link.stats()
         timing = link.link_model.timing
     assert stats["frames_other"] == 4
@@ -167,7 +159,7 @@ def test_a_transfer_that_stops_is_abandoned_after_the_isotp_timeout():
     first = IsoTpProfile().segment(Codec().encode(_estimate(), 1))[0]
     with _open(isotp_timeout_s=0.05) as link:
         _inject(link, [(ids.EST_DATA, first)])
-        assert _wait_for(lambda: link.rejections.by_reason().get("isotp_timeout", 0) == 1)
+        assert wait_for(lambda: link.rejections.by_reason().get("isotp_timeout", 0) == 1)
         assert link.endpoint("operator").receive() == []
 
 
@@ -179,7 +171,7 @@ def test_a_transfer_that_pauses_within_the_default_timeout_completes():
         time.sleep(0.05)
         _inject(link, [(ids.EST_DATA, f) for f in frames[1:]])
         got: list[object] = []
-        assert _wait_for(lambda: bool(got.extend(link.endpoint("operator").receive()) or got))
+        assert wait_for(lambda: bool(got.extend(link.endpoint("operator").receive()) or got))
         assert got == [msg]
         # the real robot never sent it: its stack and ledger refuse the flow control and the ack
         assert "isotp_timeout" not in link.rejections.by_reason()
@@ -240,7 +232,7 @@ def test_each_frame_on_an_fd_bus_costs_the_time_of_its_own_format():
         _inject(link, [(0x7FF, bytes(8))])
         _inject(link, [(0x7FF, bytes(8)), (0x7FF, bytes(12))], fd=True)
         _inject(link, [(0x7FF, bytes(8)), (0x7FF, bytes(12))], fd=True, brs=True)
-        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 5)
+        assert wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 5)
         stats = link.stats()
         t = link.link_model.timing
     want = t.frame_time_s(8, fd=False) + sum(
@@ -264,7 +256,7 @@ def test_an_overlong_frame_costs_the_time_of_the_longest_one(fd, n, longest):
     # a faulty node's frame with more data than its format holds (the virtual bus carries it)
     with _open(fd=fd) as link:
         _inject(link, [(0x7FF, bytes(n))], fd=fd)
-        assert _wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 1)
+        assert wait_for(lambda: link.rejections.by_reason().get("unknown_id", 0) == 1)
         stats = link.stats()
         want = link.link_model.timing.frame_time_s(longest, fd=fd, brs=False)
     assert stats["frames_other"] == 1
@@ -300,7 +292,7 @@ def test_close_stops_every_thread_the_transport_started(monkeypatch):
         assert [t for t in threading.enumerate() if t not in before]  # it runs threads
     ours = [t for t in threading.enumerate() if t not in before]
     assert [t.name for t in ours if t.is_alive()] == []
-    _wait_for(lambda: not any(t.is_alive() for t in threading.enumerate() if t not in before))
+    wait_for(lambda: not any(t.is_alive() for t in threading.enumerate() if t not in before))
     assert died == []
 
 

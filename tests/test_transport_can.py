@@ -15,12 +15,13 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from can_fixtures import wait_for
 
 from evtele.errors import TransportError
 from evtele.transport import create_transport, ids
@@ -63,15 +64,6 @@ def _inject(link: CanTransport, frames: list[tuple[int, bytes]], *, fd: bool | N
 
 def _reseal(data: bytes) -> bytes:
     return data[:-4] + struct.pack("<I", crc32(data[:-4]))
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 def _exchange(link: CanTransport, rng: np.random.Generator) -> None:
@@ -153,7 +145,7 @@ def test_bad_input_is_rejected_and_valid_traffic_still_gets_through(link: CanTra
     for reason, frames in cases:
         before = link.rejections.by_reason().get(reason, 0)
         _inject(link, frames)
-        assert _wait_for(lambda r=reason, b=before: link.rejections.by_reason().get(r, 0) > b), (
+        assert wait_for(lambda r=reason, b=before: link.rejections.by_reason().get(r, 0) > b), (
             reason
         )
         assert link.wait_quiet(quiet_s=0.02)  # what the injection caused came within ms
@@ -165,7 +157,7 @@ def test_bad_input_is_rejected_and_valid_traffic_still_gets_through(link: CanTra
     replay = codec.encode(sent_est, link.endpoint("robot").last_sent.seq)  # type: ignore[union-attr]
     before = link.rejections.by_reason().get("duplicate", 0)
     _inject(link, transfer(replay))
-    assert _wait_for(lambda: link.rejections.by_reason().get("duplicate", 0) > before)
+    assert wait_for(lambda: link.rejections.by_reason().get("duplicate", 0) > before)
     assert link.wait_quiet(quiet_s=0.02)
     assert link.endpoint("operator").receive() == []
     stats = link.stats()
